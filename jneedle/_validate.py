@@ -1,0 +1,76 @@
+"""Eager input checks, run in plain Python before anything is traced.
+
+Every check names the field, the offending value and the allowed range. Value
+checks run only on concrete inputs: inside ``jit``/``vmap`` the values are
+tracers (and pytree unflattening may pass placeholders), so only shapes, which
+are static, can be checked there.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def is_concrete(x: Any) -> bool:
+    """True for Python numbers and concrete (non-traced) NumPy/JAX arrays."""
+    if isinstance(x, jax.core.Tracer):
+        return False
+    return isinstance(x, (int, float, np.ndarray, np.generic, jax.Array, list, tuple))
+
+
+def is_array_like(x: Any) -> bool:
+    """True for anything that can stand as an array leaf (tracers included)."""
+    return isinstance(x, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, list, tuple))
+
+
+def _short(value: Any) -> str:
+    array = np.asarray(value)
+    if array.ndim == 0:
+        return repr(array.item())
+    if array.size <= 6:
+        return np.array2string(array, precision=6, separator=", ")
+    return f"array of shape {array.shape}"
+
+
+def check_last_axis(name: str, x: Any, size: int, owner: str) -> None:
+    """Raises ``ValueError`` unless ``x`` has shape ``(..., size)``."""
+    shape = np.shape(x)
+    if len(shape) == 0 or shape[-1] != size:
+        raise ValueError(f"{owner}: `{name}` must have shape (..., {size}), got shape {shape}.")
+
+
+def check_scalar_shape(name: str, x: Any, owner: str) -> None:
+    """Raises ``ValueError`` unless ``x`` is a scalar (or a batch of scalars is allowed by caller)."""
+    if np.ndim(x) != 0:
+        raise ValueError(f"{owner}: `{name}` must be a scalar, got shape {np.shape(x)}.")
+
+
+def check_positive(name: str, x: Any, owner: str, unit: str = "") -> None:
+    """Raises ``ValueError`` unless every entry of a concrete ``x`` is finite and > 0."""
+    if not is_concrete(x):
+        return
+    array = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(array) & (array > 0)):
+        unit = f" ({unit})" if unit else ""
+        raise ValueError(f"{owner}: `{name}` must be finite and > 0{unit}, got {_short(array)}.")
+
+
+def check_finite(name: str, x: Any, owner: str) -> None:
+    """Raises ``ValueError`` unless every entry of a concrete ``x`` is finite."""
+    if not is_concrete(x):
+        return
+    array = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{owner}: `{name}` must be finite, got {_short(array)}.")
+
+
+def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
+    """Raises ``ValueError`` if a concrete vector (last axis) has zero length."""
+    if not is_concrete(x):
+        return
+    array = np.asarray(x, dtype=float)
+    if np.any(np.linalg.norm(array, axis=-1) == 0):
+        raise ValueError(f"{owner}: `{name}` must be a nonzero vector, got {_short(array)}.")

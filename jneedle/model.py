@@ -1,0 +1,193 @@
+r"""The reduced-order bevel-tip needle model (paper eq. 1-6) and its exact step.
+
+State ``q = (x, y, z, phi, theta)``: tip position (mm), axial rotation ``phi``
+(rad) and bending angle ``theta`` (rad). Inputs: insertion speed ``v`` (mm/s)
+and rotation speed ``omega`` (rad/s); ``kappa`` (1/mm) is the needle's
+curvature in tissue. The orientation of the tip frame is (eq. 2)
+
+    R_N(phi, theta) = Rx(phi) Rz(theta),
+
+and the kinematics (eq. 6) are
+
+    x' = v cos(theta),  y' = v sin(theta) cos(phi),  z' = v sin(theta) sin(phi),
+    phi' = omega,       theta' = kappa v.
+
+**Exact zero-order-hold step.** For ``v`` and ``omega`` held constant over a
+step of length ``h`` (the way a digital controller drives the robot), ``theta``
+and ``phi`` are linear in time, ``theta(t) = theta0 + a t`` with ``a = kappa v``
+and ``phi(t) = phi0 + w t`` with ``w = omega``. Writing the products
+``sin(theta) cos(phi)`` and ``sin(theta) sin(phi)`` by the product-to-sum
+identities and using
+
+    int_0^h cos(c + g t) dt = h cos(c + g h / 2) sinc(g h / 2)
+
+(and the same with sin), the position after the step is closed-form; ``sinc``
+is the NaN-safe ``sin(x)/x`` of :mod:`jneedle.numerics`. It is exact for any
+``h`` (negative too), so accuracy does not depend on ``dt``.
+
+**Invariant.** ``d/dt sin(theta) = kappa v cos(theta) = kappa x'``, so
+``sin(theta) - kappa x`` is constant on every trajectory (EQUATIONS.md, sec. 1):
+the exact step preserves it to round-off.
+
+Reference: "Feedback-Linearization-based 3D Needle Steering in a Frenet-Serret
+Frame Using a Reduced Order Bicycle Model", eq. (1), (2), (6).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from jneedle import _validate
+from jneedle.numerics import sinc
+from jneedle.rotations import rot_x, rot_z
+
+__all__ = [
+    "STATE_SIZE",
+    "dynamics",
+    "rollout_open_loop",
+    "rotation_matrix",
+    "step",
+    "tip_direction",
+]
+
+#: Length of the state vector ``q = (x, y, z, phi, theta)``.
+STATE_SIZE = 5
+
+
+def _check_state(q: ArrayLike, owner: str) -> jnp.ndarray:
+    if jnp.shape(q) != (STATE_SIZE,):
+        raise ValueError(
+            f"{owner}: `q` must have shape (5,) = (x, y, z, phi, theta), got shape {jnp.shape(q)}; "
+            "for a batch of needles use jax.vmap."
+        )
+    return jnp.asarray(q)
+
+
+def rotation_matrix(phi: ArrayLike, theta: ArrayLike) -> jnp.ndarray:
+    """Tip orientation ``R_N = Rx(phi) Rz(theta)`` (paper eq. 2).
+
+    Args:
+        phi: axial rotation of the needle (rad).
+        theta: bending angle (rad).
+
+    Returns:
+        ``(..., 3, 3)`` rotation matrix; its first column is the tip direction.
+    """
+    return rot_x(phi) @ rot_z(theta)
+
+
+def tip_direction(q: ArrayLike) -> jnp.ndarray:
+    """Unit tip direction ``e = R_N e1 = (cos th, sin th cos ph, sin th sin ph)``.
+
+    Args:
+        q: state ``(5,)``.
+
+    Returns:
+        ``(3,)`` unit vector.
+    """
+    q = _check_state(q, "tip_direction")
+    phi, theta = q[3], q[4]
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta) * jnp.cos(phi), jnp.sin(theta) * jnp.sin(phi)])
+
+
+def dynamics(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike) -> jnp.ndarray:
+    """Right-hand side of the reduced model, ``q' = g1(q) v + g2 omega`` (eq. 6).
+
+    Args:
+        q: state ``(5,)`` = (x, y, z [mm], phi, theta [rad]).
+        v: insertion speed (mm/s), scalar.
+        omega: rotation speed (rad/s), scalar.
+        kappa: needle curvature (1/mm), scalar.
+
+    Returns:
+        ``(5,)`` time derivative of the state.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> from jneedle import model
+        >>> model.dynamics(jnp.array([0., 0., 0., 0., 0.1]), 1.0, 0.0, 0.002).shape
+        (5,)
+    """
+    q = _check_state(q, "dynamics")
+    velocity = jnp.asarray(v) * tip_direction(q)
+    return jnp.concatenate([velocity, jnp.stack([jnp.asarray(omega, velocity.dtype), kappa * v])])
+
+
+def step(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, dt: ArrayLike) -> jnp.ndarray:
+    """Exact state after ``dt`` with ``v`` and ``omega`` held constant (zero-order hold).
+
+    Not a Runge-Kutta step: the closed form of the module docstring, exact for
+    any ``dt`` (a negative ``dt`` steps backward in time).
+
+    Args:
+        q: state ``(5,)`` = (x, y, z [mm], phi, theta [rad]).
+        v: insertion speed (mm/s), scalar.
+        omega: rotation speed (rad/s), scalar.
+        kappa: needle curvature (1/mm), scalar.
+        dt: step length (s), scalar.
+
+    Returns:
+        ``(5,)`` state at time ``t + dt``.
+    """
+    q = _check_state(q, "step")
+    x, y, z, phi, theta = q
+    theta_rate = kappa * v
+    half = 0.5 * dt
+    # theta +- phi are linear in time with rates a +- w: integrate sin/cos of
+    # them exactly, evaluated at the midpoint of the step times a sinc.
+    plus_rate, minus_rate = theta_rate + omega, theta_rate - omega
+    plus_mid = theta + phi + plus_rate * half
+    minus_mid = theta - phi + minus_rate * half
+    plus_sinc, minus_sinc = sinc(plus_rate * half), sinc(minus_rate * half)
+    distance = v * dt
+    x_next = x + distance * jnp.cos(theta + theta_rate * half) * sinc(theta_rate * half)
+    y_next = y + 0.5 * distance * (jnp.sin(plus_mid) * plus_sinc + jnp.sin(minus_mid) * minus_sinc)
+    z_next = z + 0.5 * distance * (jnp.cos(minus_mid) * minus_sinc - jnp.cos(plus_mid) * plus_sinc)
+    return jnp.stack([x_next, y_next, z_next, phi + omega * dt, theta + theta_rate * dt])
+
+
+def rollout_open_loop(
+    q0: ArrayLike, v: ArrayLike, omegas: ArrayLike, kappa: ArrayLike, dt: ArrayLike
+) -> jnp.ndarray:
+    """Applies a sequence of zero-order-hold inputs with one ``lax.scan``.
+
+    Args:
+        q0: initial state ``(5,)``.
+        v: insertion speed (mm/s): a scalar, or ``(T,)`` one per step.
+        omegas: rotation speeds (rad/s), ``(T,)``, one per step.
+        kappa: needle curvature (1/mm), scalar.
+        dt: step length (s), scalar.
+
+    Returns:
+        ``(T + 1, 5)`` states; row 0 is ``q0`` and row ``k`` the state at time ``k dt``.
+
+    Raises:
+        ValueError: if the shapes do not match, or a concrete ``dt`` is not > 0.
+    """
+    q0 = _check_state(q0, "rollout_open_loop")
+    if not jnp.issubdtype(q0.dtype, jnp.floating):
+        raise ValueError(f"rollout_open_loop: `q0` must be floating point, got dtype {q0.dtype}.")
+    # Everything in the scan carries q0's precision, so float32 stays float32.
+    dtype = q0.dtype
+    omegas = jnp.asarray(omegas, dtype)
+    if omegas.ndim != 1:
+        raise ValueError(f"rollout_open_loop: `omegas` must have shape (T,), got shape {omegas.shape}.")
+    speeds = jnp.asarray(v, dtype)
+    if speeds.ndim == 0:
+        speeds = jnp.broadcast_to(speeds, omegas.shape)
+    if speeds.shape != omegas.shape:
+        raise ValueError(
+            f"rollout_open_loop: `v` must be a scalar or have the shape of `omegas` {omegas.shape}, "
+            f"got shape {speeds.shape}."
+        )
+    _validate.check_positive("dt", dt, "rollout_open_loop", "s")
+    kappa, dt = jnp.asarray(kappa, dtype), jnp.asarray(dt, dtype)
+
+    def body(q, inputs):
+        q_next = step(q, inputs[0], inputs[1], kappa, dt)
+        return q_next, q_next
+
+    _, states = jax.lax.scan(body, q0, (speeds, omegas))
+    return jnp.concatenate([q0[None], states], axis=0)

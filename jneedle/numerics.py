@@ -1,0 +1,92 @@
+"""NaN-safe elementary operations (the double-``where`` pattern).
+
+``jnp.where(mask, f(x), g(x))`` alone is not enough at a singular point: the
+gradient of the branch that is *not* selected still flows through the
+multiplication by zero and turns ``0 * inf`` into NaN. Each function here first
+replaces the singular input by a harmless value, evaluates on that, and only
+then selects; values *and* gradients are finite everywhere. Tests assert both.
+
+This is the only module that should need these guards; everything else calls it.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+__all__ = ["safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
+
+# Below this |x| the Taylor series of sin(x)/x is used: its truncation error
+# x**8/362880 < 3e-22 there, and it avoids the cancellation in the derivative
+# (x cos x - sin x) / x**2 of the direct formula.
+_SINC_TAYLOR_BELOW = 1e-2
+
+
+def safe_norm(x: ArrayLike, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
+    """Euclidean norm whose gradient at ``x = 0`` is 0 instead of NaN.
+
+    Args:
+        x: array of any shape.
+        axis: the axis reduced.
+        keepdims: keep the reduced axis with length 1.
+
+    Returns:
+        ``|x|`` along ``axis``.
+    """
+    x = jnp.asarray(x)
+    squared = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    nonzero = squared > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, squared, 1)), 0)
+
+
+def safe_sqrt(x: ArrayLike) -> jnp.ndarray:
+    """``sqrt(max(x, 0))`` with a zero (not infinite) gradient at ``x <= 0``."""
+    x = jnp.asarray(x)
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), 0)
+
+
+def safe_div(numerator: ArrayLike, denominator: ArrayLike, fallback: ArrayLike = 0.0) -> jnp.ndarray:
+    """``numerator / denominator``, or ``fallback`` where the denominator is exactly 0."""
+    denominator = jnp.asarray(denominator)
+    zero = denominator == 0
+    quotient = jnp.asarray(numerator) / jnp.where(zero, 1, denominator)
+    return jnp.where(zero, fallback, quotient)
+
+
+def safe_normalize(x: ArrayLike, fallback: ArrayLike | None = None, axis: int = -1) -> jnp.ndarray:
+    """Unit vector ``x / |x|``; ``fallback`` (default: zeros) where ``x = 0``.
+
+    Args:
+        x: vectors along ``axis``.
+        fallback: returned where ``|x| = 0``; broadcast against ``x``.
+        axis: the vector axis.
+    """
+    x = jnp.asarray(x)
+    norm = safe_norm(x, axis=axis, keepdims=True)
+    nonzero = norm > 0
+    unit = x / jnp.where(nonzero, norm, 1)
+    if fallback is None:
+        fallback = jnp.zeros_like(x)
+    return jnp.where(nonzero, unit, fallback)
+
+
+def safe_atan2(y: ArrayLike, x: ArrayLike) -> jnp.ndarray:
+    """``atan2(y, x)``, 0 with zero gradient at the undefined point ``x = y = 0``."""
+    y, x = jnp.asarray(y), jnp.asarray(x)
+    origin = (x == 0) & (y == 0)
+    return jnp.where(origin, 0, jnp.arctan2(jnp.where(origin, 0, y), jnp.where(origin, 1, x)))
+
+
+def sinc(x: ArrayLike) -> jnp.ndarray:
+    """Unnormalized sinc ``sin(x) / x`` with ``sinc(0) = 1``, smooth to all orders.
+
+    Note ``jnp.sinc`` is the *normalized* ``sin(pi x) / (pi x)``.
+    """
+    x = jnp.asarray(x)
+    small = jnp.abs(x) < _SINC_TAYLOR_BELOW
+    x_small = jnp.where(small, x, 0)
+    x2 = x_small * x_small
+    series = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
+    x_large = jnp.where(small, 1, x)
+    return jnp.where(small, series, jnp.sin(x_large) / x_large)
