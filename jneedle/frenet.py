@@ -42,9 +42,9 @@ from jax.typing import ArrayLike
 from jneedle._pytree import pytree_dataclass
 from jneedle.model import _check_state, rotation_matrix
 from jneedle.numerics import safe_atan2, safe_div, safe_norm, safe_normalize
-from jneedle.paths import Path
+from jneedle.paths import Path, PathGeometry
 
-__all__ = ["PathErrors", "PathFrame", "frame", "path_errors", "project"]
+__all__ = ["PathErrors", "PathFrame", "frame", "frame_from_geometry", "path_errors", "project"]
 
 #: Newton steps of :func:`project` when the caller does not say.
 DEFAULT_NEWTON_STEPS = 8
@@ -230,7 +230,11 @@ def frame(path: Path, u: ArrayLike) -> PathFrame:
         :class:`PathFrame`; orthonormal, finite, with finite gradients, on
         straight paths too.
     """
-    geometry = path.geometry(u)
+    return frame_from_geometry(path.geometry(u))
+
+
+def frame_from_geometry(geometry: PathGeometry) -> PathFrame:
+    """The path frame of :func:`frame`, from an already computed :class:`~jneedle.paths.PathGeometry`."""
     tangent = geometry.tangent
     straight = geometry.curvature == 0
     frenet_normal = safe_div(geometry.curvature_vector, geometry.curvature)

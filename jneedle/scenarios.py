@@ -1,0 +1,191 @@
+r"""The paper's three simulated scenarios (sec. V, Table I), made precise.
+
+Common settings (EQUATIONS.md sec. 4): plant curvature ``kappa = 0.002`` /mm
+(an 18G brachytherapy needle), controller estimate ``kappa_hat = 1.1 kappa``
+(the paper's "10% error"), ``omega_max = 10`` rad/s, entry at the origin,
+insertion along +x, ``phi0 = 0``. Choices the paper leaves open, ours:
+``v = 1`` mm/s, ``dt = 0.01`` s, ``theta0`` per scenario (``theta = 0`` is
+singular, eq. 17), the paths' exact placement, and the gains.
+
+1. ``straight_line``: :class:`~jneedle.paths.Line` along +x to depth 140 mm,
+   curvature exactly 0 (not the paper's 1e-4 hack); ``theta0 = 0.05`` rad.
+2. ``obstacle``: a sphere of diameter 10 mm centred at (70, 0, 0) on the
+   straight line to the target (140, 0, 0); desired path the planar arc of
+   radius 130 mm in the x-y plane through the entry and the target, bulging
+   to +y (sagitta 20.5 mm, initial tangent at ``asin(70/130) = 0.5686`` rad);
+   ``theta0 = 0.5686`` rad (aligned with the arc). The arc's tangent angle
+   falls from +0.569 to -0.569 rad while the needle's angle to the x axis
+   grows (``sin(theta) - kappa x`` is constant): the second half is followed
+   only on average, by spinning.
+3. ``helix``: 3D curve of constant radius of curvature 600 mm, a right-handed
+   helix with axis parallel to +x through the origin, tangent at
+   ``alpha = 0.1`` rad to the axis (helix radius ``sin^2(alpha)/c`` = 6.0 mm,
+   torsion ``c cot(alpha)`` = 0.0166 /mm), to depth 140 mm; ``theta0 = 0.1`` rad.
+
+The number of steps covers the insertion length needed to reach the target
+depth, from the invariant: ``L = (asin(sin(theta0) + kappa x) - theta0) / kappa``,
+plus 10 %; trajectories stop at the path end.
+
+Each scenario starts exactly on its path, where ``a11 = a12 = 0`` and the
+closed loop is chaotic (EQUATIONS.md): report Table I figures as the median
+over a small ensemble of starts perturbed by ~1e-10 (:func:`perturbed_starts`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jneedle._pytree import pytree_dataclass, static_field
+from jneedle.control import FLController
+from jneedle.obstacles import Sphere
+from jneedle.paths import Arc, Helix, Line, Path
+from jneedle.simulate import Trajectory, simulate, simulate_batch
+
+__all__ = ["PAPER_TABLE_I", "Scenario", "helix", "obstacle", "paper_scenarios", "perturbed_starts",
+           "required_steps", "straight_line"]
+
+#: Paper's Table I (mm): max |e_y|, max |e_z|, RMSE.
+PAPER_TABLE_I = {
+    "straight_line": (0.1, 0.076, 0.081),
+    "obstacle": (0.18, 0.108, 0.12),
+    "helix": (0.11, 0.095, 0.091),
+}
+
+KAPPA = 0.002  # 1/mm, the plant's curvature
+KAPPA_ERROR = 0.10  # the controller believes 10 % more
+OMEGA_MAX = 10.0  # rad/s
+SPEED = 1.0  # mm/s
+PERIOD = 0.01  # s
+DEPTH = 140.0  # mm
+
+# Gains (k1 1/mm^2, k2 1/mm): z2'' + k2 z2' + k1 z2 = 0 in s, critically damped
+# (k1 = k2^2 / 4). Chosen by a sweep over (k1, k2) on 8-member perturbed-start
+# ensembles (float64): on the line the RMSE is ~0.021 mm for any gains (the
+# radius v sin(theta) / omega_max of the spinning tip's precession circle); on
+# the helix (25, 10) beats stiffer gains (0.044 vs 0.045-0.046 mm); on the
+# arc stiffer is better (RMSE 0.110, 0.101, 0.098 mm for k2 = 10, 20, 40) at
+# the price of more time at saturation (31, 50, 74 %): (100, 20) is the middle.
+DEFAULT_GAINS = {"straight_line": (25.0, 10.0), "obstacle": (100.0, 20.0), "helix": (25.0, 10.0)}
+
+
+@pytree_dataclass
+class Scenario:
+    """A needle-steering scenario: path, start, plant, controller defaults and targets.
+
+    Attributes:
+        name: identifier (static).
+        path: the desired :class:`~jneedle.paths.Path`.
+        q0: ``(5,)`` initial state (mm, rad).
+        kappa: plant curvature (1/mm).
+        kappa_hat: the controller's curvature estimate (1/mm).
+        v: insertion speed (mm/s).
+        dt: control period (s).
+        omega_max: rotation limit (rad/s).
+        k1: default gain (1/mm^2).
+        k2: default gain (1/mm).
+        target: ``(3,)`` target point (mm).
+        target_depth: the insertion stops at this depth x (mm).
+        obstacles: tuple of obstacles.
+        num_steps: number of control periods (static).
+    """
+
+    name: str = static_field()
+    path: Path
+    q0: Any
+    kappa: Any
+    kappa_hat: Any
+    v: Any
+    dt: Any
+    omega_max: Any
+    k1: Any
+    k2: Any
+    target: Any
+    target_depth: Any
+    obstacles: tuple = ()
+    num_steps: int = static_field(default=1)
+
+    def controller(self, **overrides: Any) -> FLController:
+        """The scenario's :class:`~jneedle.control.FLController`; keywords override fields."""
+        fields = dict(k1=self.k1, k2=self.k2, kappa_hat=self.kappa_hat, omega_max=self.omega_max)
+        fields.update(overrides)
+        return FLController(**fields)
+
+    def run(self, controller: FLController | None = None, q0: Any = None, **kwargs: Any) -> Trajectory:
+        """Simulates the scenario (a batch if ``q0`` is ``(B, 5)``)."""
+        controller = self.controller() if controller is None else controller
+        q0 = self.q0 if q0 is None else jnp.asarray(q0)
+        run = simulate_batch if jnp.ndim(q0) == 2 else simulate
+        return run(self.path, q0, controller, kappa=self.kappa, num_steps=self.num_steps, v=self.v, dt=self.dt,
+                   target_depth=self.target_depth, **kwargs)
+
+
+def required_steps(theta0: float, depth: float, kappa: float = KAPPA, v: float = SPEED, dt: float = PERIOD,
+                   margin: float = 0.1) -> int:
+    """Control periods to reach ``depth`` from the invariant ``sin(theta) - kappa x``, plus a margin."""
+    sine = math.sin(theta0) + kappa * depth
+    if sine >= 1:
+        raise ValueError(f"required_steps: depth {depth} mm is unreachable from theta0 = {theta0} rad (sin theta > 1).")
+    length = (math.asin(sine) - theta0) / kappa
+    return int(math.ceil((1 + margin) * length / (v * dt)))
+
+
+def _scenario(name: str, path: Path, theta0: float, target, obstacles=()) -> Scenario:
+    k1, k2 = DEFAULT_GAINS[name]
+    return Scenario(
+        name=name,
+        path=path,
+        q0=jnp.array([0.0, 0.0, 0.0, 0.0, theta0]),
+        kappa=KAPPA,
+        kappa_hat=(1 + KAPPA_ERROR) * KAPPA,
+        v=SPEED,
+        dt=PERIOD,
+        omega_max=OMEGA_MAX,
+        k1=k1,
+        k2=k2,
+        target=jnp.asarray(target, dtype=jnp.result_type(float)),
+        target_depth=DEPTH,
+        obstacles=tuple(obstacles),
+        num_steps=required_steps(theta0, DEPTH),
+    )
+
+
+def straight_line() -> Scenario:
+    """Scenario 1: a straight line along +x to depth 140 mm."""
+    path = Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=DEPTH)
+    return _scenario("straight_line", path, 0.05, [DEPTH, 0.0, 0.0])
+
+
+def obstacle() -> Scenario:
+    """Scenario 2: the R = 130 mm arc around a 10 mm obstacle at 70 mm depth."""
+    radius = 130.0
+    angle = math.asin(0.5 * DEPTH / radius)
+    path = Arc(start=[0.0, 0.0, 0.0], tangent=[math.cos(angle), math.sin(angle), 0.0], bend=[0.0, -1.0, 0.0],
+               radius=radius, length=2 * radius * angle)
+    sphere = Sphere(center=jnp.array([0.5 * DEPTH, 0.0, 0.0]), radius=5.0)
+    return _scenario("obstacle", path, angle, [DEPTH, 0.0, 0.0], obstacles=(sphere,))
+
+
+def helix() -> Scenario:
+    """Scenario 3: a helix of radius of curvature 600 mm about +x, to depth 140 mm."""
+    alpha = 0.1
+    path = Helix.from_axis(start=[0.0, 0.0, 0.0], axis=[1.0, 0.0, 0.0], side=[0.0, 1.0, 0.0],
+                           tangent_angle=alpha, curvature=1 / 600, length=DEPTH / math.cos(alpha))
+    end = np.asarray(path.point(path.length))
+    return _scenario("helix", path, alpha, end)
+
+
+def paper_scenarios() -> dict[str, Scenario]:
+    """The three scenarios of the paper, by name."""
+    return {"straight_line": straight_line(), "obstacle": obstacle(), "helix": helix()}
+
+
+def perturbed_starts(scenario: Scenario, key: jax.Array, num: int = 16, scale: float = 1e-10) -> jax.Array:
+    """``(num, 5)`` copies of ``scenario.q0`` perturbed uniformly by ``+-scale`` (mm, rad); row 0 unperturbed."""
+    q0 = jnp.asarray(scenario.q0)
+    noise = jax.random.uniform(key, (num, 5), q0.dtype, -scale, scale)
+    return q0 + noise.at[0].set(0.0)

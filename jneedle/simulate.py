@@ -1,0 +1,325 @@
+r"""Closed-loop rollout: FL controller + exact zero-order-hold model, one ``lax.scan``.
+
+Each control period of length ``dt`` (paper sec. V):
+
+1. the controller sees the imaged tip position ``(x, y, z)`` (plus optional
+   measurement noise), ``phi`` from the rotation encoder, and the estimate
+   ``theta_hat = theta0_hat + kappa_hat * (inserted length)`` (integrating eq. 1
+   with its own curvature estimate);
+2. it projects the imaged tip on the path (warm-started Newton, see
+   :func:`jneedle.frenet.project`) and computes the FL command (eq. 16-17)
+   with :func:`jneedle.control.fl_omega`;
+3. the plant, with the true curvature ``kappa``, advances by the exact
+   zero-order-hold step :func:`jneedle.model.step`.
+
+A trajectory stops advancing (``active`` becomes False; the state freezes)
+when the tip passes the end of the path (the projection is clamped at the end
+and the tip lies beyond its normal plane), when ``x >= target_depth``, or on a
+failure; each trajectory carries a :class:`Status`. Row ``k`` of every output
+is the state at time ``k dt`` and the command computed from it; rows after a
+stop repeat the final state with ``active = False`` and ``omega = 0``.
+
+Batching: :func:`simulate` is for one needle. ``jax.vmap`` it at the edge
+(``jax.vmap(lambda q0, kappa: simulate(path, q0, controller, kappa=kappa,
+num_steps=n))``), or call :func:`simulate_batch`. New numeric values of the
+gains, curvatures, speeds or path leaves never recompile; ``num_steps``, the
+controller's static choices and ``checkpoint`` do.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from jneedle import _validate
+from jneedle._pytree import pytree_dataclass
+from jneedle.control import FLController, fl_omega
+from jneedle.frenet import _check_path, frame_from_geometry, project
+from jneedle.model import _check_state, step
+from jneedle.paths import Path
+
+__all__ = ["MIN_ALIGNMENT", "Status", "Trajectory", "simulate", "simulate_batch"]
+
+#: Below this cosine between tip and path directions (89.94 deg) the chained
+#: transform (z3 = A B / C) is taken as singular.
+MIN_ALIGNMENT = 1e-3
+
+
+class Status(enum.IntEnum):
+    """Per-trajectory outcome; each member's name is its message.
+
+    ``ok`` and ``reached_end`` are successes; the others freeze the
+    trajectory at its last good state.
+    """
+
+    ok = 0  #: ran all steps without reaching the path end
+    reached_end = 1  #: the tip passed the end of the path or the target depth
+    left_tube = 2  #: left the valid tube |dn| < 1/c of the path transform
+    singular_controller = 3  #: tip direction (nearly) perpendicular to the path
+    nonfinite = 4  #: a non-finite command or state
+
+    @property
+    def message(self) -> str:
+        return self.name.replace("_", " ")
+
+
+@pytree_dataclass
+class Trajectory:
+    """A closed-loop rollout; every array has ``num_steps + 1`` rows (row k: time k dt).
+
+    Attributes:
+        time: ``(N + 1,)`` time (s).
+        state: ``(N + 1, 5)`` true state (x, y, z mm; phi, theta rad).
+        state_estimate: ``(N + 1, 5)`` what the controller used (imaged position, theta_hat).
+        omega: ``(N + 1,)`` applied rotation command (rad/s); 0 once stopped.
+        omega_raw: ``(N + 1,)`` unsaturated FL quotient (rad/s).
+        u: ``(N + 1,)`` path parameter of the closest point (controller's view).
+        s: ``(N + 1,)`` arc length of the closest point (mm).
+        dn: ``(N + 1,)`` signed normal distance (mm).
+        db: ``(N + 1,)`` signed binormal distance (mm).
+        distance: ``(N + 1,)`` distance of the true tip to the path (mm).
+        z2: ``(N + 1,)`` chained coordinate ``|d|^2 / 2`` (mm^2).
+        z3: ``(N + 1,)`` chained coordinate ``dz2/ds`` (mm).
+        u1: ``(N + 1,)`` ``ds/dt`` (mm/s).
+        u2: ``(N + 1,)`` desired ``dz3/dt`` (mm/s).
+        a11: ``(N + 1,)`` (mm/rad).
+        a12: ``(N + 1,)`` (mm/s).
+        active: ``(N + 1,)`` bool, True for rows reached before the trajectory stopped.
+        status: ``()`` int, a :class:`Status` code.
+    """
+
+    time: jax.Array
+    state: jax.Array
+    state_estimate: jax.Array
+    omega: jax.Array
+    omega_raw: jax.Array
+    u: jax.Array
+    s: jax.Array
+    dn: jax.Array
+    db: jax.Array
+    distance: jax.Array
+    z2: jax.Array
+    z3: jax.Array
+    u1: jax.Array
+    u2: jax.Array
+    a11: jax.Array
+    a12: jax.Array
+    active: jax.Array
+    status: jax.Array
+
+    @property
+    def final_state(self) -> jax.Array:
+        """``(..., 5)`` the state where the trajectory stopped (or the last one)."""
+        return self.state[..., -1, :]
+
+    @property
+    def succeeded(self) -> jax.Array:
+        """True where the status is ``ok`` or ``reached_end``."""
+        return self.status <= Status.reached_end
+
+
+def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, num_steps, checkpoint):
+    dtype = q0.dtype
+    kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
+    _, u_max = path.domain
+    noisy = position_noise is not None
+    if not noisy:
+        position_noise = jnp.zeros((num_steps + 1, 3), dtype)
+    u_start = project(path, q0[:3] + position_noise[0])
+
+    def body(carry, inputs):
+        q, u_guess, done, status = carry
+        k, noise = inputs
+        imaged = q[:3] + noise
+        q_hat = jnp.concatenate([imaged, jnp.stack([q[3], theta0_hat + controller.kappa_hat * v * k * dt])])
+        u = project(path, imaged, u_guess, newton_steps=controller.newton_steps)
+        command = fl_omega(path, q_hat, u, controller, v)
+        chained = command.chained
+        geometry = path.geometry(u)
+        path_frame = frame_from_geometry(geometry)
+        offset = q_hat[:3] - geometry.point
+        if noisy:
+            true_u = project(path, q[:3], u, newton_steps=controller.newton_steps)
+            distance = jnp.linalg.norm(q[:3] - path.point(true_u))
+        else:
+            distance = chained.distance
+
+        # Why this row is the last one, first reason wins.
+        reached = ((u >= u_max) & (chained.along > 0)) | (q[0] >= target_depth)
+        failure = jnp.where(
+            ~jnp.isfinite(command.omega),
+            Status.nonfinite,
+            jnp.where(chained.tube <= 0, Status.left_tube,
+                      jnp.where(chained.alignment <= MIN_ALIGNMENT, Status.singular_controller, Status.ok)),
+        )
+        reason = jnp.where(failure != Status.ok, failure, jnp.where(reached, Status.reached_end, Status.ok))
+        stop = done | (reason != Status.ok) | (k >= num_steps)
+        omega = jnp.where(stop, 0.0, jnp.where(jnp.isfinite(command.omega), command.omega, 0.0))
+        q_next = step(q, v, omega, kappa, dt)
+        bad_next = ~jnp.all(jnp.isfinite(q_next))
+        new_status = jnp.where(done, status, jnp.where(reason != Status.ok, reason,
+                                                       jnp.where(bad_next & ~stop, Status.nonfinite, status)))
+        frozen = stop | bad_next
+        carry = (jnp.where(frozen, q, q_next), jnp.where(frozen, u_guess, u), done | frozen, new_status)
+        row = dict(
+            time=k * dt,
+            state=q,
+            state_estimate=q_hat,
+            omega=omega,
+            omega_raw=command.omega_raw,
+            u=u,
+            s=path.arc_length(u),
+            dn=jnp.dot(offset, path_frame.normal),
+            db=jnp.dot(offset, path_frame.binormal),
+            distance=distance,
+            z2=chained.z2,
+            z3=chained.z3,
+            u1=chained.u1,
+            u2=command.u2,
+            a11=chained.a11,
+            a12=chained.a12,
+            active=~done,
+        )
+        return carry, row
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    init = (q0, u_start, jnp.asarray(False), jnp.asarray(Status.ok, jnp.int32))
+    steps = jnp.arange(num_steps + 1, dtype=dtype)
+    (_, _, _, status), rows = jax.lax.scan(body, init, (steps, position_noise))
+    return Trajectory(status=status, **rows)
+
+
+_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint"))
+
+
+def _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, owner):
+    _check_path(path, owner)
+    if not isinstance(controller, FLController):
+        raise ValueError(f"{owner}: `controller` must be a jneedle.FLController, got {type(controller).__name__}.")
+    controller.check()
+    _validate.check_positive("kappa", kappa, owner, "1/mm")
+    _validate.check_positive("v", v, owner, "mm/s")
+    _validate.check_positive("dt", dt, owner, "s")
+    if not (isinstance(num_steps, int) and not isinstance(num_steps, bool) and num_steps >= 1):
+        raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
+    _validate.check_finite("q0", q0, owner)
+
+
+def simulate(
+    path: Path,
+    q0: ArrayLike,
+    controller: FLController,
+    *,
+    kappa: ArrayLike,
+    num_steps: int,
+    v: ArrayLike = 1.0,
+    dt: ArrayLike = 0.01,
+    target_depth: ArrayLike = math.inf,
+    theta0_hat: ArrayLike | None = None,
+    position_noise: ArrayLike | None = None,
+    checkpoint: bool = False,
+) -> Trajectory:
+    """Closed-loop FL needle steering along ``path`` for one needle.
+
+    Args:
+        path: the desired :class:`~jneedle.paths.Path`.
+        q0: initial true state ``(5,)`` (mm, rad).
+        controller: :class:`~jneedle.control.FLController` (gains, ``kappa_hat``,
+            ``omega_max``, saturation kind, ...).
+        kappa: the plant's (true) needle curvature (1/mm).
+        num_steps: number of control periods (static).
+        v: insertion speed (mm/s), constant.
+        dt: control period (s).
+        target_depth: stop once ``x >= target_depth`` (mm); default: only the path end stops.
+        theta0_hat: the controller's initial ``theta`` (rad); default: the true ``q0[4]``.
+        position_noise: optional ``(num_steps + 1, 3)`` imaging error added to the
+            tip position the controller sees (mm).
+        checkpoint: ``jax.checkpoint`` the scan body (less memory for gradients
+            through long horizons, same values and gradients).
+
+    Returns:
+        :class:`Trajectory` with ``num_steps + 1`` rows.
+
+    Raises:
+        ValueError: invalid shapes or values, before anything is traced.
+    """
+    q0 = _check_state(q0, "simulate")
+    if not jnp.issubdtype(q0.dtype, jnp.floating):
+        q0 = q0.astype(jnp.result_type(float))
+    _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, "simulate")
+    if position_noise is not None:
+        position_noise = jnp.asarray(position_noise, q0.dtype)
+        if position_noise.shape != (num_steps + 1, 3):
+            raise ValueError(
+                f"simulate: `position_noise` must have shape (num_steps + 1, 3) = {(num_steps + 1, 3)}, "
+                f"got {position_noise.shape}."
+            )
+    theta0_hat = q0[4] if theta0_hat is None else theta0_hat
+    return _rollout_jit(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
+                        num_steps=num_steps, checkpoint=bool(checkpoint))
+
+
+def simulate_batch(
+    path: Path,
+    q0: ArrayLike,
+    controller: FLController,
+    *,
+    kappa: ArrayLike,
+    num_steps: int,
+    v: ArrayLike = 1.0,
+    dt: ArrayLike = 0.01,
+    target_depth: ArrayLike = math.inf,
+    theta0_hat: ArrayLike | None = None,
+    position_noise: ArrayLike | None = None,
+    checkpoint: bool = False,
+) -> Trajectory:
+    """:func:`simulate` for a batch of needles, by one ``jax.vmap``.
+
+    Every numeric argument may carry a leading batch axis of a common size B
+    (``q0`` ``(B, 5)``, ``kappa`` ``(B,)``, controller leaves ``(B,)``,
+    ``position_noise`` ``(B, N + 1, 3)``, ...); unbatched ones are shared. The
+    path is shared (vmap :func:`simulate` yourself to batch paths).
+
+    Returns:
+        :class:`Trajectory` whose arrays have a leading axis B.
+    """
+    q0 = jnp.asarray(q0)
+    if q0.ndim != 2 or q0.shape[-1] != 5:
+        raise ValueError(f"simulate_batch: `q0` must have shape (B, 5), got shape {q0.shape}.")
+    if not jnp.issubdtype(q0.dtype, jnp.floating):
+        q0 = q0.astype(jnp.result_type(float))
+    _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, "simulate_batch")
+    batch = q0.shape[0]
+
+    def axis(x: Any, single_ndim: int):
+        if x is None:
+            return None
+        ndim = jnp.ndim(x)
+        if ndim == single_ndim:
+            return None
+        if ndim == single_ndim + 1 and jnp.shape(x)[0] == batch:
+            return 0
+        raise ValueError(f"simulate_batch: an argument has shape {jnp.shape(x)}; expected a leading batch axis of {batch} or none.")
+
+    theta0_hat = q0[:, 4] if theta0_hat is None else theta0_hat
+    if position_noise is not None:
+        position_noise = jnp.asarray(position_noise, q0.dtype)
+    controller_axes = jax.tree.map(lambda leaf: axis(leaf, 0), controller)
+    in_axes = (0, controller_axes, axis(kappa, 0), axis(v, 0), axis(dt, 0), axis(target_depth, 0),
+               axis(theta0_hat, 0), axis(position_noise, 2))
+
+    def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
+        return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
+                        num_steps=num_steps, checkpoint=bool(checkpoint))
+
+    return _batched_jit(single, in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
+
+
+def _batched_jit(single, in_axes):
+    return jax.jit(jax.vmap(single, in_axes=in_axes))
