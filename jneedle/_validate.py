@@ -35,19 +35,6 @@ def _short(value: Any) -> str:
     return f"array of shape {array.shape}"
 
 
-def check_last_axis(name: str, x: Any, size: int, owner: str) -> None:
-    """Raises ``ValueError`` unless ``x`` has shape ``(..., size)``."""
-    shape = np.shape(x)
-    if len(shape) == 0 or shape[-1] != size:
-        raise ValueError(f"{owner}: `{name}` must have shape (..., {size}), got shape {shape}.")
-
-
-def check_scalar_shape(name: str, x: Any, owner: str) -> None:
-    """Raises ``ValueError`` unless ``x`` is a scalar (or a batch of scalars is allowed by caller)."""
-    if np.ndim(x) != 0:
-        raise ValueError(f"{owner}: `{name}` must be a scalar, got shape {np.shape(x)}.")
-
-
 def check_positive(name: str, x: Any, owner: str, unit: str = "") -> None:
     """Raises ``ValueError`` unless every entry of a concrete ``x`` is finite and > 0."""
     if not is_concrete(x):

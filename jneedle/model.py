@@ -65,6 +65,14 @@ def _check_state(q: ArrayLike, owner: str) -> jnp.ndarray:
     return jnp.asarray(q)
 
 
+def _check_scalars(owner: str, **values: ArrayLike) -> None:
+    for name, value in values.items():
+        if jnp.ndim(value) != 0:
+            raise ValueError(
+                f"{owner}: `{name}` must be a scalar, got shape {jnp.shape(value)}; for a batch use jax.vmap."
+            )
+
+
 def rotation_matrix(phi: ArrayLike, theta: ArrayLike) -> jnp.ndarray:
     """Tip orientation ``R_N = Rx(phi) Rz(theta)`` (paper eq. 2).
 
@@ -111,6 +119,7 @@ def dynamics(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike) -> 
         (5,)
     """
     q = _check_state(q, "dynamics")
+    _check_scalars("dynamics", v=v, omega=omega, kappa=kappa)
     velocity = jnp.asarray(v) * tip_direction(q)
     return jnp.concatenate([velocity, jnp.stack([jnp.asarray(omega, velocity.dtype), kappa * v])])
 
@@ -132,6 +141,7 @@ def step(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, dt: Arr
         ``(5,)`` state at time ``t + dt``.
     """
     q = _check_state(q, "step")
+    _check_scalars("step", v=v, omega=omega, kappa=kappa, dt=dt)
     x, y, z, phi, theta = q
     theta_rate = kappa * v
     half = 0.5 * dt
@@ -182,6 +192,7 @@ def rollout_open_loop(
             f"rollout_open_loop: `v` must be a scalar or have the shape of `omegas` {omegas.shape}, "
             f"got shape {speeds.shape}."
         )
+    _check_scalars("rollout_open_loop", kappa=kappa, dt=dt)
     _validate.check_positive("dt", dt, "rollout_open_loop", "s")
     kappa, dt = jnp.asarray(kappa, dtype), jnp.asarray(dt, dtype)
 

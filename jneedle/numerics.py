@@ -16,10 +16,17 @@ from jax.typing import ArrayLike
 
 __all__ = ["safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
 
-# Below this |x| the Taylor series of sin(x)/x is used: its truncation error
-# x**8/362880 < 3e-22 there, and it avoids the cancellation in the derivative
-# (x cos x - sin x) / x**2 of the direct formula.
-_SINC_TAYLOR_BELOW = 1e-2
+
+
+def _sinc_series_radius(dtype) -> float:
+    """|x| below which the 4-term Taylor series of sin(x)/x is used.
+
+    There its truncation error x**8 / 9! is below half an ulp (0.04 in
+    float64, 0.5 in float32), and it avoids the cancellation in the derivative
+    (x cos x - sin x) / x**2 of the direct formula, which is worst just above
+    the switch.
+    """
+    return 0.8 * (float(jnp.finfo(dtype).eps) * 362880.0) ** 0.125
 
 
 def safe_norm(x: ArrayLike, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
@@ -84,7 +91,9 @@ def sinc(x: ArrayLike) -> jnp.ndarray:
     Note ``jnp.sinc`` is the *normalized* ``sin(pi x) / (pi x)``.
     """
     x = jnp.asarray(x)
-    small = jnp.abs(x) < _SINC_TAYLOR_BELOW
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    small = jnp.abs(x) < _sinc_series_radius(x.dtype)
     x_small = jnp.where(small, x, 0)
     x2 = x_small * x_small
     series = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
