@@ -61,3 +61,8 @@ def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
     array = np.asarray(x, dtype=float)
     if np.any(np.linalg.norm(array, axis=-1) == 0):
         raise ValueError(f"{owner}: `{name}` must be a nonzero vector, got {_short(array)}.")
+
+
+def is_count(x: Any, minimum: int) -> bool:
+    """True for a Python ``int`` (not ``bool``) that is at least ``minimum``."""
+    return isinstance(x, int) and not isinstance(x, bool) and x >= minimum

@@ -133,7 +133,7 @@ class FLController:
             raise ValueError(
                 f"FLController: `lie_derivatives` must be one of {LIE_DERIVATIVES}, got {self.lie_derivatives!r}."
             )
-        if not (isinstance(self.newton_steps, int) and self.newton_steps >= 1):
+        if not _validate.is_count(self.newton_steps, 1):
             raise ValueError(f"FLController: `newton_steps` must be an int >= 1, got {self.newton_steps!r}.")
         return self
 

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.model import _check_state, rotation_matrix
 from jneedle.numerics import safe_atan2, safe_div, safe_norm, safe_normalize
@@ -204,10 +205,10 @@ def project(
     """
     path = _check_path(path, "project")
     p = _check_point(p, "project")
-    if not (isinstance(newton_steps, int) and newton_steps >= 1):
+    if not _validate.is_count(newton_steps, 1):
         raise ValueError(f"project: `newton_steps` must be an int >= 1, got {newton_steps!r}.")
     if u_guess is None:
-        if not (isinstance(num_samples, int) and num_samples >= 2):
+        if not _validate.is_count(num_samples, 2):
             raise ValueError(f"project: `num_samples` must be an int >= 2, got {num_samples!r}.")
         u0 = _coarse_guess(path, p, num_samples)
     else:

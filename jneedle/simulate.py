@@ -206,7 +206,7 @@ def _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise,
     _validate.check_positive("kappa", kappa, owner, "1/mm")
     _validate.check_positive("v", v, owner, "mm/s")
     _validate.check_positive("dt", dt, owner, "s")
-    if not (isinstance(num_steps, int) and not isinstance(num_steps, bool) and num_steps >= 1):
+    if not _validate.is_count(num_steps, 1):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
     _validate.check_finite("q0", q0, owner)
 
