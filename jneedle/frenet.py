@@ -4,7 +4,8 @@ r"""Closest-point projection onto a path and the path-relative needle coordinate
 ``f(u) = |P(u) - p|^2 / 2``. :func:`project` takes a fixed number of Newton
 steps on ``f'(u) = (P - p) . P' = 0`` from a warm start (or from the best of a
 coarse sampling of the domain), each safeguarded (curvature term of ``f''``
-floored, step length bounded) and clamped to the domain. It is differentiable
+replaced by the Gauss-Newton one where it is not clearly positive, step
+length bounded) and clamped to the domain. It is differentiable
 by the implicit function theorem (a ``custom_jvp``): at an interior solution
 ``du = -(d f'(u; path, p)) / f''(u)``; at a clamped end the projection follows
 that end of the domain. No ``while_loop`` is on any differentiated path.
@@ -51,9 +52,11 @@ __all__ = ["PathErrors", "PathFrame", "frame", "frame_from_geometry", "path_erro
 DEFAULT_NEWTON_STEPS = 8
 #: Samples of the coarse global search used when no warm start is given.
 DEFAULT_NUM_SAMPLES = 64
-# f''(u) is floored at this fraction of |P'|^2: beyond the centre of curvature
-# f'' <= 0 and a plain Newton step would climb to a maximum.
-_MIN_CURVATURE_FACTOR = 0.1
+# Where f''(u) is below this fraction of |P'|^2 (beyond the centre of
+# curvature f'' <= 0 and a plain Newton step would climb to a maximum), the
+# step is the Gauss-Newton one, f'' replaced by |P'|^2. Above it the step is
+# plain Newton, so convergence stays quadratic however small f'' is.
+_MIN_CURVATURE_FACTOR = 1e-3
 # A single Newton step moves at most this fraction of the domain.
 _MAX_STEP_FRACTION = 0.25
 
@@ -129,7 +132,8 @@ def _newton_solve(path: Path, p: jax.Array, u0: jax.Array, newton_steps: int) ->
         offset = point - p
         speed2 = jnp.dot(d1, d1)
         slope = jnp.dot(offset, d1)
-        curvature_term = jnp.maximum(speed2 + jnp.dot(offset, d2), _MIN_CURVATURE_FACTOR * speed2)
+        curvature_term = speed2 + jnp.dot(offset, d2)
+        curvature_term = jnp.where(curvature_term > _MIN_CURVATURE_FACTOR * speed2, curvature_term, speed2)
         delta = jnp.clip(safe_div(slope, curvature_term), -max_step, max_step)
         return jnp.clip(u - delta, u_min, u_max)
 
@@ -231,7 +235,7 @@ def frame(path: Path, u: ArrayLike) -> PathFrame:
         :class:`PathFrame`; orthonormal, finite, with finite gradients, on
         straight paths too.
     """
-    return frame_from_geometry(path.geometry(u))
+    return frame_from_geometry(_check_path(path, "frame").geometry(u))
 
 
 def frame_from_geometry(geometry: PathGeometry) -> PathFrame:
