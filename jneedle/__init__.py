@@ -5,42 +5,70 @@ feedback-linearization controller of "Feedback-Linearization-based 3D Needle
 Steering in a Frenet-Serret Frame Using a Reduced Order Bicycle Model", with
 the corrections of ``shared/design/EQUATIONS.md``.
 
-The public API is re-exported here; modules: :mod:`jneedle.model` (eq. 1-6),
-:mod:`jneedle.paths` (desired paths and their geometry), :mod:`jneedle.frenet`
-(closest-point projection and path frame, eq. 8-11), :mod:`jneedle.numerics`
-(NaN-safe operations), :mod:`jneedle.rotations`.
+Modules: :mod:`jneedle.model` (eq. 1-6), :mod:`jneedle.paths` (desired paths
+and their geometry), :mod:`jneedle.frenet` (closest-point projection and path
+frame, eq. 8-11), :mod:`jneedle.control` (chained form and FL law, eq. 12-17),
+:mod:`jneedle.closed_loop` (the closed-loop rollout), :mod:`jneedle.metrics`
+(Table I), :mod:`jneedle.obstacles`, :mod:`jneedle.scenarios` (the paper's
+three), :mod:`jneedle.plotting`, :mod:`jneedle.numerics` (NaN-safe operations),
+:mod:`jneedle.rotations`.
 
 The library never enables float64 by itself: call
 ``jax.config.update("jax_enable_x64", True)`` before using JAX for float64.
 """
 
-from jneedle import frenet, model, numerics, paths, rotations
+from jneedle import closed_loop, control, frenet, metrics, model, numerics, obstacles, paths, rotations, scenarios
+from jneedle.closed_loop import Status, Trajectory, simulate, simulate_batch
+from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.frenet import PathErrors, PathFrame, frame, path_errors, project
+from jneedle.metrics import TrackingMetrics, tracking_metrics
 from jneedle.model import dynamics, rollout_open_loop, rotation_matrix, step, tip_direction
+from jneedle.obstacles import Sphere
 from jneedle.paths import Arc, Bezier, Helix, Line, Path, PathGeometry
+from jneedle.scenarios import Scenario, paper_scenarios
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Arc",
     "Bezier",
+    "ChainedForm",
+    "FLCommand",
+    "FLController",
     "Helix",
     "Line",
     "Path",
     "PathErrors",
     "PathFrame",
     "PathGeometry",
+    "Scenario",
+    "Sphere",
+    "Status",
+    "TrackingMetrics",
+    "Trajectory",
+    "chained_form",
+    "closed_loop",
+    "control",
     "dynamics",
+    "fl_omega",
     "frame",
     "frenet",
+    "metrics",
     "model",
     "numerics",
+    "obstacles",
+    "paper_scenarios",
     "path_errors",
     "paths",
     "project",
     "rollout_open_loop",
     "rotation_matrix",
     "rotations",
+    "saturate",
+    "scenarios",
+    "simulate",
+    "simulate_batch",
     "step",
     "tip_direction",
+    "tracking_metrics",
 ]

@@ -37,7 +37,9 @@ fields ``g2 = (0, 0, 0, 1, 0)`` (rotation) and ``g1 = (e, 0, kappa_hat)``
 it vanishes on the path and at ``theta = 0``. The quotient is never formed
 with a small ``a11``: where ``|u2 - a12| >= omega_limit |a11|`` the command is
 the saturated ``omega_limit * sign((u2 - a12) a11)`` (the rotation that moves
-``z3`` toward its target rate, as fast as allowed), and within the dead zone
+``z3`` toward its target rate, as fast as allowed; an ``a11`` of exactly 0
+counts as positive, so an exactly symmetric start still starts to spin,
+unless ``sin(theta) = 0``, where rotation cannot act), and within the dead zone
 ``|d| <= dead_zone`` the command is 0, so a needle exactly on a path it can
 follow is not made to drill. Values and gradients stay finite (double-where).
 
@@ -58,6 +60,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 from jneedle import _validate
@@ -125,8 +128,10 @@ class FLController:
             _validate.check_positive(name, getattr(self, name), "FLController", unit)
         for name in ("dead_zone", "drill_radius", "drill_omega_max"):
             value = getattr(self, name)
-            if _validate.is_concrete(value) and not (jnp.all(jnp.isfinite(jnp.asarray(value))) and jnp.all(jnp.asarray(value) >= 0)):
-                raise ValueError(f"FLController: `{name}` must be finite and >= 0, got {value!r}.")
+            if _validate.is_concrete(value):
+                array = np.asarray(value, dtype=float)
+                if not np.all(np.isfinite(array) & (array >= 0)):
+                    raise ValueError(f"FLController: `{name}` must be finite and >= 0, got {value!r}.")
         if self.saturation not in SATURATIONS:
             raise ValueError(f"FLController: `saturation` must be one of {SATURATIONS}, got {self.saturation!r}.")
         if self.lie_derivatives not in LIE_DERIVATIVES:
@@ -289,8 +294,12 @@ def saturate(omega: ArrayLike, omega_max: ArrayLike, kind: str = "hard") -> jax.
     raise ValueError(f"saturate: `kind` must be one of {SATURATIONS}, got {kind!r}.")
 
 
-def _guarded_command(numerator, a11, limit, kind):
-    """Saturated ``numerator / a11`` that never divides by a small ``a11``."""
+def _guarded_command(numerator, a11, limit, kind, rotation_acts):
+    """Saturated ``numerator / a11`` that never divides by a small ``a11``.
+
+    ``rotation_acts`` is False where rotating cannot change the heading at
+    all (``sin(theta) = 0``); there an ``a11`` of exactly 0 gives no rotation.
+    """
     raw = safe_div(numerator, a11)
     if kind == "none":
         return raw, raw
@@ -300,7 +309,11 @@ def _guarded_command(numerator, a11, limit, kind):
     beyond = jnp.abs(numerator) >= flat * limit * jnp.abs(a11)
     quotient = numerator / jnp.where(beyond, 1.0, a11)
     inside = saturate(jnp.where(beyond, 0.0, quotient), limit, kind)
-    return jnp.where(beyond, limit * jnp.sign(numerator) * jnp.sign(a11), inside), raw
+    # a11 = 0 exactly off the path while rotation does act (planar motion in
+    # the path's plane, where a small rotation changes z3 only to second
+    # order) must not freeze the needle: count its sign as +1 so that it spins.
+    a11_sign = jnp.where(a11 < 0, -1.0, jnp.where((a11 > 0) | rotation_acts, 1.0, 0.0))
+    return jnp.where(beyond, limit * jnp.sign(numerator) * a11_sign, inside), raw
 
 
 def fl_omega(
@@ -330,6 +343,7 @@ def fl_omega(
     ramp = jnp.clip(safe_div(chained.distance, controller.drill_radius, 1.0), 0.0, 1.0)
     limit = jnp.where(controller.drill_radius > 0,
                       controller.drill_omega_max + (limit - controller.drill_omega_max) * ramp, limit)
-    omega, raw = _guarded_command(u2 - chained.a12, chained.a11, limit, controller.saturation)
+    rotation_acts = jnp.sin(jnp.asarray(q_hat)[4]) != 0
+    omega, raw = _guarded_command(u2 - chained.a12, chained.a11, limit, controller.saturation, rotation_acts)
     omega = jnp.where(chained.distance <= controller.dead_zone, jnp.zeros_like(omega), omega)
     return FLCommand(omega=omega, omega_raw=raw, u2=u2, limit=limit, chained=chained)

@@ -57,6 +57,9 @@ DEFAULT_NUM_SAMPLES = 64
 # step is the Gauss-Newton one, f'' replaced by |P'|^2. Above it the step is
 # plain Newton, so convergence stays quadratic however small f'' is.
 _MIN_CURVATURE_FACTOR = 1e-3
+# |f'(u)| below this many ulps of |P'| (|P| + |p| + 1 mm) counts as zero when
+# deciding whether the projection is clamped at an end.
+_CLAMP_TOLERANCE = 1000
 # A single Newton step moves at most this fraction of the domain.
 _MAX_STEP_FRACTION = 0.25
 
@@ -161,9 +164,13 @@ def _project_jvp(newton_steps, primals, tangents):
     curvature_term = jnp.dot(d1, d1) + jnp.dot(point - p, d2)
     interior = -safe_div(value_dot, curvature_term)
     (u_min, u_max), (u_min_dot, u_max_dot) = jax.jvp(lambda path: path.domain, (path,), (path_dot,))
-    # At an end where the unconstrained minimum lies outside, u moves with the end.
-    clamped_low = (u <= u_min) & (value > 0)
-    clamped_high = (u >= u_max) & (value < 0)
+    # At an end where the unconstrained minimum lies outside, u moves with the
+    # end. A slope of round-off size (a tip in the end's normal plane, as at
+    # the start of a rollout) counts as interior, so that the one-sided
+    # derivative for a tip moving into the path is the one taken.
+    tolerance = _CLAMP_TOLERANCE * jnp.finfo(point.dtype).eps * safe_norm(d1) * (safe_norm(point) + safe_norm(p) + 1)
+    clamped_low = (u <= u_min) & (value > tolerance)
+    clamped_high = (u >= u_max) & (value < -tolerance)
     u_dot = jnp.where(clamped_low, u_min_dot, jnp.where(clamped_high, u_max_dot, interior))
     return u, u_dot
 

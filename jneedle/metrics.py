@@ -1,4 +1,4 @@
-r"""Tracking metrics of a closed-loop :class:`~jneedle.simulate.Trajectory` (paper Table I).
+r"""Tracking metrics of a closed-loop :class:`~jneedle.closed_loop.Trajectory` (paper Table I).
 
 Definitions (EQUATIONS.md sec. 4):
 
@@ -26,7 +26,7 @@ from jax.typing import ArrayLike
 
 from jneedle._pytree import pytree_dataclass
 from jneedle.paths import Path
-from jneedle.simulate import Trajectory
+from jneedle.closed_loop import Trajectory
 
 __all__ = ["TrackingMetrics", "clearance", "depth_parameter", "lateral_errors", "rmse", "saturated_fraction",
            "target_error", "tracking_metrics"]
@@ -48,7 +48,7 @@ class TrackingMetrics:
         clearance: minimum signed distance to the obstacle surfaces (inf without obstacles).
         saturated_fraction: fraction of periods at the rotation limit (dimensionless).
         final_depth: x of the final tip position.
-        status: :class:`~jneedle.simulate.Status` code.
+        status: :class:`~jneedle.closed_loop.Status` code.
     """
 
     max_abs_e_y: jax.Array
@@ -132,7 +132,7 @@ def tracking_metrics(
 
     Args:
         path: the desired path.
-        trajectory: an unbatched :class:`~jneedle.simulate.Trajectory`.
+        trajectory: an unbatched :class:`~jneedle.closed_loop.Trajectory`.
         target: ``(3,)`` target (mm); default: the path end.
         obstacles: obstacles with a ``signed_distance(p)`` method.
         omega_max: the rotation limit used (rad/s).

@@ -56,10 +56,10 @@ __all__ = [
 STATE_SIZE = 5
 
 
-def _check_state(q: ArrayLike, owner: str) -> jnp.ndarray:
+def _check_state(q: ArrayLike, owner: str, name: str = "q") -> jnp.ndarray:
     if jnp.shape(q) != (STATE_SIZE,):
         raise ValueError(
-            f"{owner}: `q` must have shape (5,) = (x, y, z, phi, theta), got shape {jnp.shape(q)}; "
+            f"{owner}: `{name}` must have shape (5,) = (x, y, z, phi, theta), got shape {jnp.shape(q)}; "
             "for a batch of needles use jax.vmap."
         )
     return jnp.asarray(q)

@@ -12,7 +12,7 @@ import numpy as np
 
 from jneedle.metrics import depth_parameter, lateral_errors
 from jneedle.paths import Path
-from jneedle.simulate import Trajectory
+from jneedle.closed_loop import Trajectory
 
 __all__ = ["plot_rollout"]
 
@@ -29,7 +29,7 @@ def plot_rollout(path: Path, trajectory: Trajectory, *, title: str = "", obstacl
 
     Args:
         path: the desired path.
-        trajectory: one (unbatched) :class:`~jneedle.simulate.Trajectory`.
+        trajectory: one (unbatched) :class:`~jneedle.closed_loop.Trajectory`.
         title: figure title.
         obstacles: spheres (``center``, ``radius``) drawn in the views.
         omega_max: draws the rotation limit on the omega panel.

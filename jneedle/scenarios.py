@@ -44,7 +44,7 @@ from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.control import FLController
 from jneedle.obstacles import Sphere
 from jneedle.paths import Arc, Helix, Line, Path
-from jneedle.simulate import Trajectory, simulate, simulate_batch
+from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 
 __all__ = ["PAPER_TABLE_I", "Scenario", "helix", "obstacle", "paper_scenarios", "perturbed_starts",
            "required_steps", "straight_line"]

@@ -674,3 +674,22 @@ def test_float32_smoke():
             a, b = float(getattr(c32.chained, field)), float(getattr(c64.chained, field))
             _record(f"float32 vs float64 {field} (rel)", abs(a - b) / abs(b))
             np.testing.assert_allclose(a, b, rtol=1e-3, err_msg=field)
+
+
+@pytest.mark.parametrize("lie", ["autodiff", "closed_form"])
+def test_exactly_symmetric_planar_state_still_rotates(lie):
+    """a11 = 0 exactly off the path while rotation acts (planar motion in the path's plane):
+    the command must not be 0, or the needle would never leave the plane of symmetry."""
+    line = paths.Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=140.0)
+    controller = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, lie_derivatives=lie)
+    for dtype in (jnp.float32, jnp.float64):
+        q = jnp.array([10.0, 0.5, 0.0, 0.0, 0.05], dtype)
+        u = frenet.project(jax.tree.map(lambda x: jnp.asarray(x, dtype), line), q[:3])
+        cmd = jax.jit(control.fl_omega)(jax.tree.map(lambda x: jnp.asarray(x, dtype), line), q, u,
+                                         jax.tree.map(lambda x: jnp.asarray(x, dtype), controller), 1.0)
+        assert float(cmd.chained.a11) == 0.0
+        assert abs(float(cmd.omega)) == pytest.approx(10.0)
+    # theta = 0: rotation cannot act, so no rotation is commanded.
+    q = jnp.array([10.0, 0.5, 0.0, 0.0, 0.0])
+    cmd = control.fl_omega(line, q, frenet.project(line, q[:3]), controller, 1.0)
+    assert float(cmd.omega) == 0.0

@@ -29,6 +29,7 @@ controller's static choices and ``checkpoint`` do.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from typing import Any
 
@@ -40,7 +41,7 @@ from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.control import FLController, fl_omega
 from jneedle.frenet import _check_path, frame_from_geometry, project
-from jneedle.model import _check_state, step
+from jneedle.model import step
 from jneedle.paths import Path
 
 __all__ = ["MIN_ALIGNMENT", "Status", "Trajectory", "simulate", "simulate_batch"]
@@ -198,7 +199,17 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
 _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint"))
 
 
-def _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, owner):
+@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint"))
+def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, *,
+                   in_axes, num_steps, checkpoint):
+    def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
+        return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
+                        num_steps=num_steps, checkpoint=checkpoint)
+
+    return jax.vmap(single, in_axes=in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
+
+
+def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
     _check_path(path, owner)
     if not isinstance(controller, FLController):
         raise ValueError(f"{owner}: `controller` must be a jneedle.FLController, got {type(controller).__name__}.")
@@ -208,7 +219,33 @@ def _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise,
     _validate.check_positive("dt", dt, owner, "s")
     if not _validate.is_count(num_steps, 1):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
+
+
+def _as_dtype(tree: Any, dtype) -> Any:
+    """Floating leaves (Python floats included) as arrays of ``dtype``.
+
+    One precision for the whole rollout, and one jit cache entry whether a
+    value came as a Python float or an array.
+    """
+
+    def cast(leaf):
+        python_number = isinstance(leaf, (int, float)) and not isinstance(leaf, bool)
+        if python_number or (hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.floating)):
+            return jnp.asarray(leaf, dtype)
+        return leaf
+
+    return jax.tree.map(cast, tree)
+
+
+def _prepare(q0, owner, batched):
+    q0 = jnp.asarray(q0)
+    expected = "(B, 5)" if batched else "(5,)"
+    if q0.shape[-1:] != (5,) or q0.ndim != (2 if batched else 1):
+        raise ValueError(f"{owner}: `q0` must have shape {expected} = (x, y, z, phi, theta), got shape {q0.shape}.")
+    if not jnp.issubdtype(q0.dtype, jnp.floating):
+        q0 = q0.astype(jnp.result_type(float))
     _validate.check_finite("q0", q0, owner)
+    return q0
 
 
 def simulate(
@@ -229,7 +266,8 @@ def simulate(
 
     Args:
         path: the desired :class:`~jneedle.paths.Path`.
-        q0: initial true state ``(5,)`` (mm, rad).
+        q0: initial true state ``(5,)`` (mm, rad); its dtype is the rollout's
+            precision (float leaves of the other inputs are cast to it).
         controller: :class:`~jneedle.control.FLController` (gains, ``kappa_hat``,
             ``omega_max``, saturation kind, ...).
         kappa: the plant's (true) needle curvature (1/mm).
@@ -248,11 +286,17 @@ def simulate(
 
     Raises:
         ValueError: invalid shapes or values, before anything is traced.
+
+    Example:
+        >>> line = jneedle.Line(start=[0., 0, 0], direction=[1., 0, 0], length=140.)
+        >>> controller = jneedle.FLController(k1=25., k2=10., kappa_hat=0.0022)
+        >>> q0 = jnp.array([0., 1., 0., 0., 0.05])           # 1 mm off the line
+        >>> trajectory = jneedle.simulate(line, q0, controller, kappa=0.002, num_steps=15_000)
+        >>> jneedle.Status(int(trajectory.status)).name
+        'reached_end'
     """
-    q0 = _check_state(q0, "simulate")
-    if not jnp.issubdtype(q0.dtype, jnp.floating):
-        q0 = q0.astype(jnp.result_type(float))
-    _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, "simulate")
+    q0 = _prepare(q0, "simulate", batched=False)
+    _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate")
     if position_noise is not None:
         position_noise = jnp.asarray(position_noise, q0.dtype)
         if position_noise.shape != (num_steps + 1, 3):
@@ -261,6 +305,8 @@ def simulate(
                 f"got {position_noise.shape}."
             )
     theta0_hat = q0[4] if theta0_hat is None else theta0_hat
+    path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
+        (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     return _rollout_jit(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
                         num_steps=num_steps, checkpoint=bool(checkpoint))
 
@@ -284,20 +330,17 @@ def simulate_batch(
     Every numeric argument may carry a leading batch axis of a common size B
     (``q0`` ``(B, 5)``, ``kappa`` ``(B,)``, controller leaves ``(B,)``,
     ``position_noise`` ``(B, N + 1, 3)``, ...); unbatched ones are shared. The
-    path is shared (vmap :func:`simulate` yourself to batch paths).
+    path is shared (vmap :func:`simulate` yourself to batch paths). Compiled
+    once per ``num_steps``, static choices and pattern of batched arguments.
 
     Returns:
         :class:`Trajectory` whose arrays have a leading axis B.
     """
-    q0 = jnp.asarray(q0)
-    if q0.ndim != 2 or q0.shape[-1] != 5:
-        raise ValueError(f"simulate_batch: `q0` must have shape (B, 5), got shape {q0.shape}.")
-    if not jnp.issubdtype(q0.dtype, jnp.floating):
-        q0 = q0.astype(jnp.result_type(float))
-    _check_inputs(path, q0, controller, kappa, v, dt, num_steps, position_noise, "simulate_batch")
+    q0 = _prepare(q0, "simulate_batch", batched=True)
+    _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate_batch")
     batch = q0.shape[0]
 
-    def axis(x: Any, single_ndim: int):
+    def axis(name: str, x: Any, single_ndim: int):
         if x is None:
             return None
         ndim = jnp.ndim(x)
@@ -305,21 +348,23 @@ def simulate_batch(
             return None
         if ndim == single_ndim + 1 and jnp.shape(x)[0] == batch:
             return 0
-        raise ValueError(f"simulate_batch: an argument has shape {jnp.shape(x)}; expected a leading batch axis of {batch} or none.")
+        raise ValueError(
+            f"simulate_batch: `{name}` has shape {jnp.shape(x)}; expected {single_ndim} dimensions, "
+            f"or a leading batch axis of {batch} (the batch of `q0`)."
+        )
 
     theta0_hat = q0[:, 4] if theta0_hat is None else theta0_hat
     if position_noise is not None:
         position_noise = jnp.asarray(position_noise, q0.dtype)
-    controller_axes = jax.tree.map(lambda leaf: axis(leaf, 0), controller)
-    in_axes = (0, controller_axes, axis(kappa, 0), axis(v, 0), axis(dt, 0), axis(target_depth, 0),
-               axis(theta0_hat, 0), axis(position_noise, 2))
-
-    def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
-        return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
-                        num_steps=num_steps, checkpoint=bool(checkpoint))
-
-    return _batched_jit(single, in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
-
-
-def _batched_jit(single, in_axes):
-    return jax.jit(jax.vmap(single, in_axes=in_axes))
+        if position_noise.shape[-2:] != (num_steps + 1, 3):
+            raise ValueError(
+                f"simulate_batch: `position_noise` must have shape ([B,] num_steps + 1, 3), got {position_noise.shape}."
+            )
+    controller_axes = jax.tree.map(lambda leaf: axis("controller", leaf, 0), controller)
+    in_axes = (0, controller_axes, axis("kappa", kappa, 0), axis("v", v, 0), axis("dt", dt, 0),
+               axis("target_depth", target_depth, 0), axis("theta0_hat", theta0_hat, 0),
+               axis("position_noise", position_noise, 2))
+    path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
+        (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
+    return _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
+                          in_axes=in_axes, num_steps=num_steps, checkpoint=bool(checkpoint))
