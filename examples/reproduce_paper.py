@@ -9,9 +9,7 @@ Run: ``python examples/reproduce_paper.py [--ensemble 16] [--out out/reproduce] 
 """
 
 import argparse
-import json
 import os
-import tempfile
 import time
 
 
@@ -34,6 +32,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import numpy as np
 
+    import jneedle.io
     from jneedle import metrics, plotting, scenarios
 
     all_scenarios = scenarios.paper_scenarios()
@@ -98,13 +97,7 @@ def main() -> None:
         print(f"{'':14s} batch of {args.ensemble} x {table[name]['steps']} steps: "
               f"{first:.1f} s with compile, {run_time:.2f} s after")
 
-    # Atomic write: a temporary file in the same folder, then rename.
-    target = os.path.join(args.out, "table.json")
-    with tempfile.NamedTemporaryFile("w", dir=args.out, delete=False, suffix=".tmp") as handle:
-        json.dump(table, handle, indent=2)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(handle.name, target)
+    jneedle.io.write_json_atomic(os.path.join(args.out, "table.json"), table)
     print(f"\nfigures and table.json written to {args.out}")
 
 

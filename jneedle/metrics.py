@@ -120,6 +120,7 @@ def saturated_fraction(trajectory: Trajectory, omega_max: ArrayLike, relative_to
     return _active_mean(saturated.astype(trajectory.omega.dtype), trajectory.active)
 
 
+@jax.jit
 def tracking_metrics(
     path: Path,
     trajectory: Trajectory,
@@ -128,7 +129,7 @@ def tracking_metrics(
     obstacles: Sequence[Any] = (),
     omega_max: ArrayLike = 10.0,
 ) -> TrackingMetrics:
-    """All of :class:`TrackingMetrics` for one trajectory (vmap it for a batch).
+    """All of :class:`TrackingMetrics` for one trajectory (jitted; vmap it for a batch).
 
     Args:
         path: the desired path.

@@ -1,0 +1,48 @@
+"""Atomic file writes: nothing a user saved is lost to a crash mid-write.
+
+Each writer puts the data in a temporary file in the destination's folder,
+flushes and ``fsync``s it, then renames it over the destination (atomic on
+POSIX), and ``fsync``s the folder so that the rename itself is durable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+__all__ = ["write_bytes_atomic", "write_json_atomic"]
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Writes ``data`` to ``path`` atomically (temporary file, fsync, rename).
+
+    The file gets the usual permissions for a new file (``0o666`` less the umask).
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    descriptor, temporary = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(descriptor, 0o666 & ~umask)
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+    directory = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int = 2) -> None:
+    """Writes ``obj`` as JSON to ``path`` atomically."""
+    write_bytes_atomic(path, (json.dumps(obj, indent=indent) + "\n").encode())

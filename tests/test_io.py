@@ -1,0 +1,65 @@
+"""Atomic writes and the example scripts, run as a user would."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jneedle import io
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_write_json_atomic_roundtrip_and_permissions(tmp_path):
+    target = tmp_path / "result.json"
+    io.write_json_atomic(target, {"a": [1, 2.5]})
+    assert json.loads(target.read_text()) == {"a": [1, 2.5]}
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (target.stat().st_mode & 0o777) == (0o666 & ~umask)
+    io.write_json_atomic(target, {"b": 1})
+    assert json.loads(target.read_text()) == {"b": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]  # no temporary left behind
+
+
+def test_failed_write_keeps_the_old_file(tmp_path):
+    target = tmp_path / "result.json"
+    io.write_json_atomic(target, {"kept": True})
+    with pytest.raises(TypeError):
+        io.write_json_atomic(target, {"bad": object()})  # not JSON-serializable: fails before writing
+    with pytest.raises(TypeError):
+        io.write_bytes_atomic(target, "not bytes")  # fails while writing the temporary file
+    assert json.loads(target.read_text()) == {"kept": True}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]
+
+
+def _run(args, tmp_path):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_reproduce_paper_script_runs(tmp_path):
+    out = tmp_path / "repro"
+    result = _run(["examples/reproduce_paper.py", "--scenarios", "straight_line", "--ensemble", "2",
+                   "--out", str(out)], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "Table I" in result.stdout and "RMSE" in result.stdout
+    table = json.loads((out / "table.json").read_text())
+    assert table["straight_line"]["jneedle_median_mm"]["rmse"] < 0.081
+    assert (out / "fig4_straight_line.png").stat().st_size > 10_000
+
+
+def test_reproduce_paper_rejects_unknown_scenario(tmp_path):
+    result = _run(["examples/reproduce_paper.py", "--scenarios", "nope", "--out", str(tmp_path)], tmp_path)
+    assert result.returncode == 2
+    assert "unknown scenario" in result.stderr
+
+
+@pytest.mark.slow
+def test_open_loop_example_runs(tmp_path):
+    result = _run(["examples/open_loop.py", "--out", str(tmp_path)], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "open_loop.png").exists()
