@@ -174,7 +174,7 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             omega=omega,
             omega_raw=command.omega_raw,
             u=u,
-            s=path.arc_length(u),
+            s=chained.z1,
             dn=jnp.dot(offset, path_frame.normal),
             db=jnp.dot(offset, path_frame.binormal),
             distance=distance,

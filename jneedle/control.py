@@ -149,6 +149,7 @@ class ChainedForm:
 
     Attributes:
         u: path parameter of the closest point.
+        z1: ``s``, the arc length of the closest point (mm).
         z2: ``|d|^2 / 2`` (mm^2).
         z3: ``dz2/ds`` (mm).
         u1: ``ds/dt`` (mm/s).
@@ -161,6 +162,7 @@ class ChainedForm:
     """
 
     u: jax.Array
+    z1: jax.Array
     z2: jax.Array
     z3: jax.Array
     u1: jax.Array
@@ -236,7 +238,7 @@ def chained_form(
     v: ArrayLike,
     lie_derivatives: str = "autodiff",
 ) -> ChainedForm:
-    """Chained coordinates ``z2, z3``, ``u1`` and ``a11, a12`` at a state.
+    """Chained coordinates ``z1, z2, z3``, ``u1`` and ``a11, a12`` at a state.
 
     Args:
         path: the desired :class:`~jneedle.paths.Path`.
@@ -265,6 +267,7 @@ def chained_form(
         a11, a12 = rates[0], v * rates[1]
     return ChainedForm(
         u=u,
+        z1=path.arc_length(u),
         z2=0.5 * jnp.dot(d, d),
         z3=safe_div(a * b, c),
         u1=v * safe_div(c, b),

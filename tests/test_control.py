@@ -460,7 +460,8 @@ def test_guard_states_autodiff_matches_closed_form(kind, pairs):
 
 @settings(max_examples=40, deadline=None)
 @given(
-    omega=st.floats(-1e12, 1e12, allow_nan=False),
+    # XLA on CPU flushes subnormals to zero: they are not a saturation question.
+    omega=st.floats(-1e12, 1e12, allow_nan=False, allow_subnormal=False),
     omega_max=st.floats(0.01, 100.0),
 )
 def test_saturate_formulas(omega, omega_max):

@@ -316,10 +316,10 @@ def test_two_half_steps_equal_one_step(rng):
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.lists(st.floats(-20, 20), min_size=5, max_size=5),
-    st.floats(0, 5),
-    st.floats(-10, 10),
-    st.floats(0, 0.05),
+    st.lists(st.floats(-20, 20, allow_subnormal=False), min_size=5, max_size=5),
+    st.floats(0, 5, allow_subnormal=False),
+    st.floats(-10, 10, allow_subnormal=False),
+    st.floats(0, 0.05, allow_subnormal=False),
     st.floats(0.01, 3.0),
     st.floats(0.05, 0.95),
 )
