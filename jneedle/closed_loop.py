@@ -174,7 +174,6 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             omega=omega,
             omega_raw=command.omega_raw,
             u=u,
-            s=chained.z1,
             dn=jnp.dot(offset, path_frame.normal),
             db=jnp.dot(offset, path_frame.binormal),
             distance=distance,
@@ -193,6 +192,9 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     init = (q0, u_start, jnp.asarray(False), jnp.asarray(Status.ok, jnp.int32))
     steps = jnp.arange(num_steps + 1, dtype=dtype)
     (_, _, _, status), rows = jax.lax.scan(body, init, (steps, position_noise))
+    # Arc lengths after the loop, vectorized: a Bezier's needs a quadrature,
+    # and nothing inside the loop depends on it.
+    rows["s"] = jax.vmap(path.arc_length)(rows["u"])
     return Trajectory(status=status, **rows)
 
 
