@@ -10,20 +10,23 @@ and their geometry), :mod:`jneedle.frenet` (closest-point projection and path
 frame, eq. 8-11), :mod:`jneedle.control` (chained form and FL law, eq. 12-17),
 :mod:`jneedle.closed_loop` (the closed-loop rollout), :mod:`jneedle.metrics`
 (Table I), :mod:`jneedle.obstacles`, :mod:`jneedle.scenarios` (the paper's
-three), :mod:`jneedle.plotting`, :mod:`jneedle.numerics` (NaN-safe operations),
-:mod:`jneedle.rotations`.
+three), :mod:`jneedle.plotting`, :mod:`jneedle.objectives` and :mod:`jneedle.tuning`
+(differentiable tuning, in progress), :mod:`jneedle.io` (atomic writes),
+:mod:`jneedle.numerics` (NaN-safe operations), :mod:`jneedle.rotations`.
 
 The library never enables float64 by itself: call
 ``jax.config.update("jax_enable_x64", True)`` before using JAX for float64.
 """
 
-from jneedle import closed_loop, control, frenet, metrics, model, numerics, obstacles, paths, rotations, scenarios
+from jneedle import (closed_loop, control, frenet, io, metrics, model, numerics, objectives, obstacles, paths,
+                     rotations, scenarios, tuning)
 from jneedle.closed_loop import Status, Trajectory, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.frenet import PathErrors, PathFrame, frame, path_errors, project
 from jneedle.metrics import TrackingMetrics, tracking_metrics
 from jneedle.model import dynamics, rollout_open_loop, rotation_matrix, step, tip_direction
-from jneedle.obstacles import Sphere
+from jneedle.objectives import LossWeights
+from jneedle.obstacles import Cylinder, Sphere
 from jneedle.paths import Arc, Bezier, Helix, Line, Path, PathGeometry
 from jneedle.scenarios import Scenario, paper_scenarios
 
@@ -33,10 +36,12 @@ __all__ = [
     "Arc",
     "Bezier",
     "ChainedForm",
+    "Cylinder",
     "FLCommand",
     "FLController",
     "Helix",
     "Line",
+    "LossWeights",
     "Path",
     "PathErrors",
     "PathFrame",
@@ -53,9 +58,11 @@ __all__ = [
     "fl_omega",
     "frame",
     "frenet",
+    "io",
     "metrics",
     "model",
     "numerics",
+    "objectives",
     "obstacles",
     "paper_scenarios",
     "path_errors",
@@ -71,4 +78,5 @@ __all__ = [
     "step",
     "tip_direction",
     "tracking_metrics",
+    "tuning",
 ]

@@ -39,16 +39,13 @@ from jax.typing import ArrayLike
 
 from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
-from jneedle.control import FLController, fl_omega
+from jneedle.control import MIN_ALIGNMENT, MIN_TUBE, FLController, fl_omega
 from jneedle.frenet import _check_path, frame_from_geometry, project
 from jneedle.model import step
 from jneedle.paths import Path
 
-__all__ = ["MIN_ALIGNMENT", "Status", "Trajectory", "simulate", "simulate_batch"]
+__all__ = ["Status", "Trajectory", "simulate", "simulate_batch"]
 
-#: Below this cosine between tip and path directions (89.94 deg) the chained
-#: transform (z3 = A B / C) is taken as singular.
-MIN_ALIGNMENT = 1e-3
 
 
 class Status(enum.IntEnum):
@@ -155,7 +152,7 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         failure = jnp.where(
             ~jnp.isfinite(command.omega),
             Status.nonfinite,
-            jnp.where(chained.tube <= 0, Status.left_tube,
+            jnp.where(chained.tube <= MIN_TUBE, Status.left_tube,
                       jnp.where(chained.alignment <= MIN_ALIGNMENT, Status.singular_controller, Status.ok)),
         )
         reason = jnp.where(failure != Status.ok, failure, jnp.where(reached, Status.reached_end, Status.ok))

@@ -75,6 +75,8 @@ __all__ = [
     "FLCommand",
     "FLController",
     "LIE_DERIVATIVES",
+    "MIN_ALIGNMENT",
+    "MIN_TUBE",
     "SATURATIONS",
     "chained_form",
     "fl_omega",
@@ -85,6 +87,11 @@ __all__ = [
 SATURATIONS = ("hard", "smooth", "none")
 #: Ways of computing a11 and a12.
 LIE_DERIVATIVES = ("autodiff", "closed_form")
+#: Below this cosine between tip and path directions (89.94 deg) the chained
+#: transform (z3 = A B / C) counts as singular: the rollout stops there.
+MIN_ALIGNMENT = 1e-3
+#: Below this B = 1 - d.K the tip counts as out of the valid tube |dn| < 1/c.
+MIN_TUBE = 1e-3
 # Beyond |x| = this, tanh(x) is 1 to within 1e-17: the smooth saturation then
 # uses the sign alone, which keeps its gradient finite as a11 -> 0.
 _TANH_FLAT = 20.0
@@ -194,32 +201,39 @@ class FLCommand:
 
 
 def _frame_free_terms(geometry: PathGeometry, q: jax.Array):
-    """A = d.e, B = 1 - d.K, C = e.t and the vectors they are built from."""
+    """A = d.e, B = 1 - d.K, C = e.t and the vectors they are built from.
+
+    B and C are floored at :data:`MIN_TUBE` and :data:`MIN_ALIGNMENT`: below
+    them the transform is invalid (the rollout stops there with a status), and
+    the floors keep 1/B and 1/C^2 from overflowing, in float32 too, so that
+    values and gradients stay finite. The unfloored values are reported by
+    :func:`chained_form` as ``tube`` and ``alignment``.
+    """
     rotation = rotation_matrix(q[3], q[4])
     e = rotation[:, 0]
     d = q[:3] - geometry.point
     a = jnp.dot(d, e)
     b = 1 - jnp.dot(d, geometry.curvature_vector)
     c = jnp.dot(e, geometry.tangent)
-    return d, rotation, a, b, c
+    return d, rotation, a, jnp.maximum(b, MIN_TUBE), jnp.maximum(c, MIN_ALIGNMENT), b, c
 
 
 def _z3(path: Path, q: jax.Array, u_guess: jax.Array) -> jax.Array:
     # One Newton step from the converged u: the value is unchanged and the
     # implicit-function JVP of `project` carries du/dp.
     u = project(path, q[:3], u_guess, newton_steps=1)
-    _, _, a, b, c = _frame_free_terms(path.geometry(u), q)
-    return safe_div(a * b, c)
+    _, _, a, b, c, _, _ = _frame_free_terms(path.geometry(u), q)
+    return a * b / c
 
 
 def _closed_form_lie(geometry: PathGeometry, q: jax.Array, kappa_hat, v):
-    d, rotation, a, b, c = _frame_free_terms(geometry, q)
+    d, rotation, a, b, c, _, _ = _frame_free_terms(geometry, q)
     e, e_theta = rotation[:, 0], rotation[:, 1]
     e_phi = jnp.sin(q[4]) * rotation[:, 2]
     t, k, k_s = geometry.tangent, geometry.curvature_vector, geometry.dcurvature_vector_ds
     s2 = jnp.sum(jnp.cross(e, t) ** 2)
     d_k, e_k = jnp.dot(d, k), jnp.dot(e, k)
-    inv_b, inv_c2 = safe_div(1.0, b), safe_div(1.0, c * c)
+    inv_b, inv_c2 = 1 / b, 1 / (c * c)
     a11 = b * (jnp.dot(d, e_phi) * c - a * jnp.dot(e_phi, t)) * inv_c2
     a12 = v * inv_c2 * (
         ((s2 - d_k) * inv_b + kappa_hat * jnp.dot(d, e_theta)) * b * c
@@ -256,7 +270,7 @@ def chained_form(
         raise ValueError(f"chained_form: `lie_derivatives` must be one of {LIE_DERIVATIVES}, got {lie_derivatives!r}.")
     u = jnp.asarray(u, q.dtype)
     geometry = path.geometry(u)
-    d, rotation, a, b, c = _frame_free_terms(geometry, q)
+    d, rotation, a, b, c, tube, alignment = _frame_free_terms(geometry, q)
     if lie_derivatives == "closed_form":
         a11, a12 = _closed_form_lie(geometry, q, kappa_hat, v)
     else:
@@ -269,14 +283,14 @@ def chained_form(
         u=u,
         z1=path.arc_length(u),
         z2=0.5 * jnp.dot(d, d),
-        z3=safe_div(a * b, c),
-        u1=v * safe_div(c, b),
+        z3=a * b / c,
+        u1=v * c / b,
         a11=a11,
         a12=a12,
         distance=safe_norm(d),
         along=jnp.dot(d, geometry.tangent),
-        tube=b,
-        alignment=c,
+        tube=tube,
+        alignment=alignment,
     )
 
 

@@ -232,7 +232,8 @@ def path_geometry(p: jax.Array, d1: jax.Array, d2: jax.Array, d3: jax.Array) -> 
     singular on a straight path (``P' x P'' = 0``) is a safe division with 0
     as the value there. Where the sine of the angle between ``P'`` and ``P''``
     is below ``1000 eps`` (round-off of a straight curve), the point counts
-    as straight: ``c = tau = dc/ds = 0`` and ``K = 0``.
+    as straight: ``c = tau = dc/ds = 0``; ``K`` and ``dK/ds`` are then of
+    round-off size (exactly 0 for a :class:`Line`), with exact gradients.
 
     Args:
         p, d1, d2, d3: ``(3,)`` arrays ``P, P', P'', P'''``.
@@ -242,19 +243,22 @@ def path_geometry(p: jax.Array, d1: jax.Array, d2: jax.Array, d3: jax.Array) -> 
     """
     speed = safe_norm(d1)
     inv_speed = safe_div(1.0, speed)
-    cross = _cross(d1, d2)
+    raw_cross = _cross(d1, d2)
     # A straight curve can give P' x P'' of round-off size instead of exactly 0
     # (a Bezier through collinear points); its direction is noise, and the
     # torsion formula would divide noise by noise. Below _STRAIGHT_SINE times
-    # |P'| |P''| the curve is treated as straight at this point.
+    # |P'| |P''| the curve is treated as straight at this point: c, tau and
+    # dc/ds (which divide by |P' x P''|) are 0. The curvature vector K and dK/ds
+    # are polynomial in the derivatives and use the raw product, so their
+    # gradients (a straight Bezier starting to bend) stay exact.
     tolerance = _STRAIGHT_SINE * jnp.finfo(speed.dtype).eps * speed * safe_norm(d2)
-    cross = jnp.where(safe_norm(cross) <= tolerance, jnp.zeros_like(cross), cross)
+    cross = jnp.where(safe_norm(raw_cross) <= tolerance, jnp.zeros_like(raw_cross), raw_cross)
     cross_norm = safe_norm(cross)
     d1_dot_d2 = jnp.dot(d1, d2)
-    cross_cross_d1 = _cross(cross, d1)
+    cross_cross_d1 = _cross(raw_cross, d1)
     # K = dt/ds; d/du of it by the product rule, then divided by ds/du.
     curvature_vector = cross_cross_d1 * inv_speed**4
-    dk_du = (_cross(_cross(d1, d3), d1) + _cross(cross, d2)) * inv_speed**4 - 4 * d1_dot_d2 * cross_cross_d1 * inv_speed**6
+    dk_du = (_cross(_cross(d1, d3), d1) + _cross(raw_cross, d2)) * inv_speed**4 - 4 * d1_dot_d2 * cross_cross_d1 * inv_speed**6
     curvature = cross_norm * inv_speed**3
     dc_du = safe_div(jnp.dot(cross, _cross(d1, d3)), cross_norm) * inv_speed**3 - 3 * cross_norm * d1_dot_d2 * inv_speed**5
     return PathGeometry(

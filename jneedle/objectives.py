@@ -1,0 +1,158 @@
+r"""Smooth, differentiable loss terms of a closed-loop rollout, for tuning.
+
+Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
+(one needle; ``vmap`` for a batch) and the scenario's geometry. Only the
+``active`` rows count. With ``T`` a softness length (mm):
+
+* tracking: mean over time of ``|d|^2`` (mm^2), the squared RMSE;
+* target: ``|p_final - target|^2`` (mm^2);
+* soft clearance: ``-T logsumexp(-sd_k / T)`` over the rows ``k`` and all
+  obstacles (a smooth lower bound of the minimum signed distance ``sd``; the
+  shaft lies on the tip's past trajectory), and the hinge
+  ``T softplus((margin - clearance) / T)`` (mm), ~0 once the clearance
+  exceeds the margin by a few T;
+* effort: mean of ``(omega / omega_max)^2`` (spinning drills tissue);
+* path curvature: mean over the path of ``softplus((c - c_max) / c_max)``,
+  so that the path stays within what the reduced model can follow and
+  the path transform stays valid (``|dn| < 1/c``).
+
+:class:`LossWeights` combines them; :func:`loss_terms` returns all of them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from jneedle._pytree import pytree_dataclass
+from jneedle.closed_loop import Trajectory
+from jneedle.paths import Path
+
+__all__ = [
+    "LossWeights",
+    "clearance_penalty",
+    "curvature_penalty",
+    "effort",
+    "loss_terms",
+    "soft_clearance",
+    "target_loss",
+    "total_loss",
+    "tracking_loss",
+]
+
+
+@pytree_dataclass
+class LossWeights:
+    """Weights and shapes of the tuning loss (all differentiable leaves).
+
+    Attributes:
+        tracking: weight of the mean squared distance (1/mm^2).
+        target: weight of the squared target error (1/mm^2).
+        clearance: weight of the clearance hinge (1/mm).
+        effort: weight of the mean ``(omega / omega_max)^2``.
+        curvature: weight of the path-curvature penalty.
+        margin: required clearance from every obstacle surface (mm).
+        softness: softness length T of the soft-min and the hinge (mm).
+        curvature_max: path curvature above which the penalty grows (1/mm).
+    """
+
+    tracking: Any = 1.0
+    target: Any = 1.0
+    clearance: Any = 10.0
+    effort: Any = 1e-3
+    curvature: Any = 1.0
+    margin: Any = 2.0
+    softness: Any = 0.5
+    curvature_max: Any = 0.02
+
+
+def _weights(trajectory: Trajectory) -> jax.Array:
+    return trajectory.active.astype(trajectory.distance.dtype)
+
+
+def tracking_loss(trajectory: Trajectory) -> jax.Array:
+    """Mean over the active rows of the squared closest-point distance (mm^2)."""
+    weights = _weights(trajectory)
+    return jnp.sum(weights * trajectory.distance**2) / jnp.maximum(jnp.sum(weights), 1)
+
+
+def target_loss(trajectory: Trajectory, target: ArrayLike) -> jax.Array:
+    """Squared distance from the final tip position to ``target`` (mm^2)."""
+    offset = trajectory.final_state[:3] - jnp.asarray(target)
+    return jnp.dot(offset, offset)
+
+
+def soft_clearance(trajectory: Trajectory, obstacles: Sequence[Any], softness: ArrayLike = 0.5) -> jax.Array:
+    """Smooth minimum over active rows and obstacles of the signed surface distance (mm).
+
+    ``-T logsumexp(-sd / T)``: below the true minimum by at most
+    ``T log(count)``, so a conservative clearance. ``inf``-free: without
+    obstacles it returns a large positive number (1e6 mm).
+    """
+    positions = trajectory.state[:, :3]
+    if not obstacles:
+        return jnp.asarray(1e6, positions.dtype)
+    distances = jnp.stack([jax.vmap(obstacle.signed_distance)(positions) for obstacle in obstacles])
+    # Inactive rows (after the stop) are moved far away rather than dropped,
+    # which keeps shapes static.
+    distances = jnp.where(trajectory.active[None, :], distances, 1e6)
+    return -softness * jax.nn.logsumexp(-distances / softness)
+
+
+def clearance_penalty(clearance: ArrayLike, margin: ArrayLike, softness: ArrayLike = 0.5) -> jax.Array:
+    """``T softplus((margin - clearance) / T)`` (mm): ~0 once clear, linear when violated."""
+    return softness * jax.nn.softplus((margin - clearance) / softness)
+
+
+def effort(trajectory: Trajectory, omega_max: ArrayLike) -> jax.Array:
+    """Mean over the active rows of ``(omega / omega_max)^2`` (dimensionless, in [0, 1])."""
+    weights = _weights(trajectory)
+    return jnp.sum(weights * (trajectory.omega / omega_max) ** 2) / jnp.maximum(jnp.sum(weights), 1)
+
+
+def curvature_penalty(path: Path, curvature_max: ArrayLike, num: int = 33) -> jax.Array:
+    """Mean over ``num`` parameter values of ``softplus((c - c_max) / c_max) - softplus(-1)``, >= ~0."""
+    u_min, u_max = path.domain
+    curvatures = jax.vmap(lambda u: path.geometry(u).curvature)(jnp.linspace(u_min, u_max, num))
+    excess = (curvatures - curvature_max) / curvature_max
+    return jnp.mean(jax.nn.softplus(excess) - jax.nn.softplus(-1.0 + 0 * excess))
+
+
+def loss_terms(
+    path: Path,
+    trajectory: Trajectory,
+    *,
+    target: ArrayLike,
+    obstacles: Sequence[Any],
+    omega_max: ArrayLike,
+    weights: LossWeights,
+) -> dict[str, jax.Array]:
+    """Every term of the loss for one trajectory (unweighted), plus its soft clearance.
+
+    Returns:
+        dict with ``tracking`` (mm^2), ``target`` (mm^2), ``clearance_penalty``
+        (mm), ``effort``, ``curvature`` and ``soft_clearance`` (mm).
+    """
+    clearance = soft_clearance(trajectory, obstacles, weights.softness)
+    return {
+        "tracking": tracking_loss(trajectory),
+        "target": target_loss(trajectory, target),
+        "clearance_penalty": clearance_penalty(clearance, weights.margin, weights.softness),
+        "effort": effort(trajectory, omega_max),
+        "curvature": curvature_penalty(path, weights.curvature_max),
+        "soft_clearance": clearance,
+    }
+
+
+def total_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:
+    """Weighted sum of the terms of :func:`loss_terms` (each may be a batch mean)."""
+    return (
+        weights.tracking * terms["tracking"]
+        + weights.target * terms["target"]
+        + weights.clearance * terms["clearance_penalty"]
+        + weights.effort * terms["effort"]
+        + weights.curvature * terms["curvature"]
+    )

@@ -1,0 +1,142 @@
+"""Objectives, obstacles and the tuning library: gradients against finite differences, descent."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import jax.flatten_util
+import optax
+import pytest
+
+import jneedle
+from jneedle import objectives, obstacles, scenarios, tuning
+
+
+def test_cylinder_signed_distance_against_brute_force(rng):
+    center, axis, radius, length = np.array([1.0, -2.0, 0.5]), np.array([0.3, 1.0, -0.2]), 2.0, 6.0
+    unit = axis / np.linalg.norm(axis)
+    finite = obstacles.Cylinder(center, axis, radius, length).check()
+    infinite = obstacles.Cylinder(center, axis, radius).check()
+    # Dense samples of the finite cylinder's surface (side and caps).
+    basis = np.linalg.svd(unit[None])[2][1:]
+    angles = np.linspace(0, 2 * np.pi, 181)
+    ring = np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1]
+    side = [center + h * unit + radius * ring for h in np.linspace(-length / 2, length / 2, 121)]
+    caps = [center + s * length / 2 * unit + r * ring for s in (-1, 1) for r in np.linspace(0, radius, 41)]
+    surface = np.concatenate(side + caps)
+    for _ in range(20):
+        p = center + rng.normal(size=3) * 4
+        brute = np.min(np.linalg.norm(surface - p, axis=1))
+        offset = p - center
+        along = offset @ unit
+        inside = abs(along) < length / 2 and np.linalg.norm(offset - along * unit) < radius
+        np.testing.assert_allclose(float(finite.signed_distance(p)), -brute if inside else brute, atol=0.05)
+        radial = np.linalg.norm(offset - along * unit) - radius
+        np.testing.assert_allclose(float(infinite.signed_distance(p)), radial, atol=1e-12)
+    with pytest.raises(ValueError, match="`radius`"):
+        obstacles.Cylinder(center, axis, -1.0).check()
+    with pytest.raises(ValueError, match="`axis`"):
+        obstacles.Cylinder(center, np.zeros(3), 1.0).check()
+
+
+def _trajectory_through(points):
+    """A Trajectory-like object with given tip positions, all rows active."""
+    points = jnp.asarray(points)
+    n = points.shape[0]
+    zeros = jnp.zeros(n)
+    state = jnp.concatenate([points, jnp.zeros((n, 2))], axis=1)
+    return jneedle.Trajectory(time=zeros, state=state, state_estimate=state, omega=zeros, omega_raw=zeros, u=zeros,
+                              s=zeros, dn=zeros, db=zeros, distance=zeros, z2=zeros, z3=zeros, u1=zeros, u2=zeros,
+                              a11=zeros, a12=zeros, active=jnp.ones(n, bool), status=jnp.asarray(1))
+
+
+def test_soft_clearance_bounds_the_true_minimum():
+    sphere = obstacles.Sphere(jnp.array([70.0, 0.0, 0.0]), 5.0)
+    xs = np.linspace(0, 140, 141)
+    points = np.stack([xs, 8 + 0.01 * (xs - 70) ** 2, 0 * xs], axis=1)
+    trajectory = _trajectory_through(points)
+    true = float(np.min(np.linalg.norm(points - [70, 0, 0], axis=1)) - 5)
+    for softness in (0.1, 0.5, 2.0):
+        soft = float(objectives.soft_clearance(trajectory, (sphere,), softness))
+        assert true - softness * math.log(len(xs)) - 1e-12 <= soft <= true + 1e-12
+    assert float(objectives.clearance_penalty(2.0 + 10 * 0.5, 2.0, 0.5)) < 1e-4  # clear by 10 T
+    np.testing.assert_allclose(float(objectives.clearance_penalty(-1.0, 2.0, 0.5)), 3.0, rtol=1e-3)
+    assert float(objectives.soft_clearance(trajectory, (), 0.5)) >= 1e5
+
+
+def test_bezier_from_arc_keeps_entry_and_fits():
+    scenario = scenarios.obstacle()
+    bezier = tuning.bezier_from_path(scenario.path, degree=6)
+    points = np.asarray(bezier.control_points)
+    np.testing.assert_allclose(points[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(points[-1], [140.0, 0.0, 0.0], atol=1e-9)
+    tangent = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    np.testing.assert_allclose(tangent, np.asarray(scenario.path.geometry(0.0).tangent), atol=1e-12)
+    samples = np.asarray(bezier.sample(101))
+    centre = np.array([70.0, -math.sqrt(130**2 - 70**2), 0.0])
+    assert np.max(np.abs(np.linalg.norm(samples - centre, axis=1) - 130.0)) < 0.05  # mm
+
+
+def _small_problem(batch=2, num_steps=200, k1=0.04, k2=0.4, offset_std=0.5, heading_std=0.05, checkpoint=True):
+    """A short insertion (2 mm) along the line scenario, as a quintic Bezier.
+
+    Soft gains and perturbed headings keep the closed loop out of its chaotic
+    regime (stiff gains spin the needle at the limit, where gradients explode
+    and finite differences cannot resolve them).
+    """
+    scenario = scenarios.straight_line()
+    bezier = tuning.bezier_from_path(scenario.path, degree=5)
+    scenario = jneedle.Scenario(name="short", path=bezier, q0=scenario.q0, kappa=scenario.kappa,
+                                kappa_hat=scenario.kappa_hat, v=scenario.v, dt=scenario.dt,
+                                omega_max=scenario.omega_max, k1=k1, k2=k2, target=scenario.target,
+                                target_depth=scenario.target_depth,
+                                obstacles=(obstacles.Sphere(jnp.array([70.0, 3.0, 0.0]), 2.0),), num_steps=num_steps)
+    points = bezier.control_points
+    problem = tuning.TuningProblem(scenario=scenario, head=points[:2], tail=points[-1:],
+                                   uncertainty=tuning.Uncertainty(offset_std=offset_std, heading_std=heading_std),
+                                   weights=objectives.LossWeights(target=0.0), tune="both", batch=batch,
+                                   checkpoint=checkpoint)
+    return problem, tuning.initial_params(bezier, k1, k2)
+
+
+@pytest.mark.slow
+def test_loss_gradient_matches_finite_differences_with_and_without_checkpoint():
+    key = jax.random.key(3)
+    gradients = []
+    for checkpoint in (True, False):
+        problem, params = _small_problem(checkpoint=checkpoint)
+        loss = jax.jit(lambda p: tuning.loss_and_metrics(p, key, problem)[0])
+        grad = jax.jit(jax.grad(lambda p: tuning.loss_and_metrics(p, key, problem)[0]))(params)
+        gradients.append(grad)
+        flat, unravel = jax.flatten_util.ravel_pytree(params)
+        flat_grad = jax.flatten_util.ravel_pytree(grad)[0]
+        assert np.all(np.isfinite(flat_grad))
+        for index in (0, 1, 2, 5, len(flat) - 1):
+            h = 1e-5 * max(1.0, abs(float(flat[index])))
+            plus = loss(unravel(flat.at[index].add(h)))
+            minus = loss(unravel(flat.at[index].add(-h)))
+            fd = (float(plus) - float(minus)) / (2 * h)
+            np.testing.assert_allclose(float(flat_grad[index]), fd, rtol=1e-4, atol=1e-9)
+    for a, b in zip(jax.tree.leaves(gradients[0]), jax.tree.leaves(gradients[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.slow
+def test_gradients_finite_at_singular_points():
+    """Needle exactly on a straight (collinear-Bezier) path, rotation saturated."""
+    problem, params = _small_problem(offset_std=0.0)
+    problem = tuning.TuningProblem(scenario=problem.scenario, head=problem.head, tail=problem.tail,
+                                   uncertainty=tuning.Uncertainty(offset_std=0.0, heading_std=0.0),
+                                   weights=problem.weights, tune="both", batch=2)
+    (value, aux), grad = jax.jit(jax.value_and_grad(
+        lambda p: tuning.loss_and_metrics(p, jax.random.key(0), problem), has_aux=True))(params)
+    assert np.isfinite(float(value))
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(grad))
+    assert float(aux["effort"]) > 0.1  # the rotation does saturate (duty cycling)
+
+
+def test_optimizer_rejects_unknown_choice():
+    with pytest.raises(ValueError, match="`tune`"):
+        tuning.make_optimizer("everything")
+    assert isinstance(tuning.make_optimizer("both"), optax.GradientTransformation)
