@@ -109,6 +109,9 @@ class FLController:
         dead_zone: distance to the path (mm) below which the command is 0.
         drill_radius: distance (mm) within which the limit is reduced (0 = off).
         drill_omega_max: the limit on the path itself when ``drill_radius > 0`` (rad/s).
+        damping: ``epsilon`` of the damped inversion ``(u2 - a12) a11 / (a11^2 + epsilon^2)``
+            (mm/rad); 0 (default) is the exact FL law (eq. 17). A small positive value
+            removes the jump of the command across ``a11 = 0``, for gradient-based tuning.
         saturation: ``"hard"``, ``"smooth"`` or ``"none"`` (static).
         lie_derivatives: ``"autodiff"`` or ``"closed_form"`` (static).
         newton_steps: projection Newton steps per control period, warm-started (static).
@@ -121,6 +124,7 @@ class FLController:
     dead_zone: Any = 1e-9
     drill_radius: Any = 0.0
     drill_omega_max: Any = 1.0
+    damping: Any = 0.0
     saturation: str = static_field(default="hard")
     lie_derivatives: str = static_field(default="autodiff")
     newton_steps: int = static_field(default=3)
@@ -133,7 +137,7 @@ class FLController:
         """
         for name, unit in (("k1", "1/mm^2"), ("k2", "1/mm"), ("kappa_hat", "1/mm"), ("omega_max", "rad/s")):
             _validate.check_positive(name, getattr(self, name), "FLController", unit)
-        for name in ("dead_zone", "drill_radius", "drill_omega_max"):
+        for name in ("dead_zone", "drill_radius", "drill_omega_max", "damping"):
             value = getattr(self, name)
             if _validate.is_concrete(value):
                 array = np.asarray(value, dtype=float)
@@ -361,6 +365,11 @@ def fl_omega(
     limit = jnp.where(controller.drill_radius > 0,
                       controller.drill_omega_max + (limit - controller.drill_omega_max) * ramp, limit)
     rotation_acts = jnp.sin(jnp.asarray(q_hat)[4]) != 0
-    omega, raw = _guarded_command(u2 - chained.a12, chained.a11, limit, controller.saturation, rotation_acts)
+    numerator = u2 - chained.a12
+    omega, raw = _guarded_command(numerator, chained.a11, limit, controller.saturation, rotation_acts)
+    # Damped inversion: smooth across a11 = 0, where the exact law jumps from
+    # +limit to -limit (a surface of the state space, on and off the path).
+    damped = numerator * chained.a11 / (chained.a11**2 + controller.damping**2 + (controller.damping == 0))
+    omega = jnp.where(controller.damping > 0, saturate(damped, limit, controller.saturation), omega)
     omega = jnp.where(chained.distance <= controller.dead_zone, jnp.zeros_like(omega), omega)
     return FLCommand(omega=omega, omega_raw=raw, u2=u2, limit=limit, chained=chained)

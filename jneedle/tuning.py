@@ -20,9 +20,12 @@ frozen group gets ``set_to_zero``. :func:`make_update` returns the jitted
 pure ``update(params, opt_state, key) -> (params, opt_state, metrics)``.
 
 Training uses the smooth saturation ``omega_max tanh(omega / omega_max)``
-(differentiable everywhere) and the closed-form a11/a12 (faster to compile
-and to differentiate twice); :func:`evaluate` measures the tuned result with
-the real, hard-saturated controller on held-out samples.
+(differentiable everywhere), the damped FL inversion (``TuningProblem.damping``;
+the exact law jumps from +omega_max to -omega_max across the surface
+``a11 = 0``, which makes the loop chaotic and its gradients explode) and the
+closed-form a11/a12 (faster to compile and to differentiate twice);
+:func:`evaluate` measures the tuned result with the hard-saturated controller
+(same damping) on held-out samples.
 """
 
 from __future__ import annotations
@@ -144,6 +147,10 @@ class TuningProblem:
         tail: ``(0 or 1, 3)`` fixed last control point (the target) (mm).
         uncertainty: :class:`Uncertainty` of the batch.
         weights: :class:`~jneedle.objectives.LossWeights`.
+        damping: the controller's damped inversion ``epsilon`` (mm/rad), see
+            :class:`~jneedle.control.FLController`: the exact law's jump across
+            ``a11 = 0`` makes the closed loop chaotic and its gradients explode
+            (~1e45 after 500 steps); ``epsilon = 0.01`` keeps them ~1e-2.
         tune: ``"gains"``, ``"path"`` or ``"both"`` (static).
         batch: uncertainty samples per step (static).
         checkpoint: ``jax.checkpoint`` the rollout's scan body (static).
@@ -154,6 +161,7 @@ class TuningProblem:
     tail: Any
     uncertainty: Uncertainty
     weights: LossWeights
+    damping: Any = 0.01
     tune: str = static_field(default="both")
     batch: int = static_field(default=8)
     checkpoint: bool = static_field(default=True)
@@ -178,8 +186,8 @@ def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, sa
     """The :class:`~jneedle.control.FLController` of the current gains."""
     scenario = problem.scenario
     return FLController(k1=jnp.exp(params["gains"]["log_k1"]), k2=jnp.exp(params["gains"]["log_k2"]),
-                        kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max, saturation=saturation,
-                        lie_derivatives=lie_derivatives)
+                        kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max, damping=problem.damping,
+                        saturation=saturation, lie_derivatives=lie_derivatives)
 
 
 def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, checkpoint: bool):

@@ -694,3 +694,30 @@ def test_exactly_symmetric_planar_state_still_rotates(lie):
     q = jnp.array([10.0, 0.5, 0.0, 0.0, 0.0])
     cmd = control.fl_omega(line, q, frenet.project(line, q[:3]), controller, 1.0)
     assert float(cmd.omega) == 0.0
+
+
+def test_damped_inversion_is_smooth_across_a11_zero():
+    """damping > 0: omega = (u2 - a12) a11 / (a11^2 + eps^2), continuous where the exact law jumps."""
+    line = paths.Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=140.0)
+    exact = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, saturation="none", lie_derivatives="closed_form")
+    damped = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, saturation="none",
+                                  lie_derivatives="closed_form", damping=0.01)
+    command = jax.jit(lambda q, c: control.fl_omega(line, q, frenet.project(line, q[:3]), c, 1.0))
+    # Turning phi moves a11 through 0 (near phi = 0.95 for this state).
+    commands = [command(jnp.array([10.0, 0.5, 0.7, phi, 0.3]), damped) for phi in np.linspace(0.85, 1.05, 81)]
+    a11 = np.array([float(c.chained.a11) for c in commands])
+    omega = np.array([float(c.omega) for c in commands])
+    numerator = np.array([float(c.u2 - c.chained.a12) for c in commands])
+    assert a11.min() < 0 < a11.max()
+    assert np.all(np.isfinite(omega))
+    # x / (x^2 + eps^2) is 1/eps^2-Lipschitz: no jump where a11 changes sign.
+    bound = np.abs(numerator).max() / 0.01**2 * np.abs(np.diff(a11)) + np.abs(np.diff(numerator)) / 0.02
+    assert np.all(np.abs(np.diff(omega)) <= 1.1 * bound)
+    # Far from a11 = 0 (|a11| >> eps) the damped law is the exact one.
+    q = jnp.array([10.0, 0.5, 0.7, 0.1, 0.3])
+    c_exact, c_damped = command(q, exact), command(q, damped)
+    a11 = float(c_exact.chained.a11)
+    assert abs(a11) > 0.05
+    np.testing.assert_allclose(float(c_damped.omega), float(c_exact.omega), rtol=(0.01 / a11) ** 2 * 2)
+    with pytest.raises(ValueError, match="`damping`"):
+        control.FLController(k1=1.0, k2=1.0, kappa_hat=0.002, damping=-1.0).check()

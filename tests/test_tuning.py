@@ -136,6 +136,25 @@ def test_gradients_finite_at_singular_points():
     assert float(aux["effort"]) > 0.1  # the rotation does saturate (duty cycling)
 
 
+@pytest.mark.slow
+def test_a_few_dozen_steps_halve_the_loss():
+    """Soft starting gains converge slowly from 0.5 mm off; 30 Adam steps on log-gains fix that."""
+    problem, params = _small_problem(batch=2, num_steps=1000, k1=0.002, k2=0.1, offset_std=0.5)
+    start_path = params["path"]
+    optimizer = tuning.make_optimizer("gains", lr_gains=0.2)
+    update = tuning.make_update(problem, optimizer)
+    state = optimizer.init(params)
+    key = jax.random.key(0)
+    losses = []
+    for _ in range(30):
+        params, state, metrics = update(params, state, key)
+        losses.append(float(metrics["loss"]))
+    last = float(tuning.loss_and_metrics(params, key, problem)[0])
+    assert last < 0.5 * losses[0]
+    assert np.all(np.isfinite(losses))
+    np.testing.assert_array_equal(params["path"], start_path)  # the path group is frozen
+
+
 def test_optimizer_rejects_unknown_choice():
     with pytest.raises(ValueError, match="`tune`"):
         tuning.make_optimizer("everything")
