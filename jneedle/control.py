@@ -111,7 +111,10 @@ class FLController:
         drill_omega_max: the limit on the path itself when ``drill_radius > 0`` (rad/s).
         damping: ``epsilon`` of the damped inversion ``(u2 - a12) a11 / (a11^2 + epsilon^2)``
             (mm/rad); 0 (default) is the exact FL law (eq. 17). A small positive value
-            removes the jump of the command across ``a11 = 0``, for gradient-based tuning.
+            removes the jump of the command across ``a11 = 0``, for gradient-based tuning,
+            at a price: where ``|a11| << epsilon`` (close to the path, ``a11 ~ |d| sin(theta)``)
+            the damped law hardly rotates, so tracking errors below ~``epsilon / sin(theta)``
+            are left uncorrected.
         saturation: ``"hard"``, ``"smooth"`` or ``"none"`` (static).
         lie_derivatives: ``"autodiff"`` or ``"closed_form"`` (static).
         newton_steps: projection Newton steps per control period, warm-started (static).
@@ -369,7 +372,12 @@ def fl_omega(
     omega, raw = _guarded_command(numerator, chained.a11, limit, controller.saturation, rotation_acts)
     # Damped inversion: smooth across a11 = 0, where the exact law jumps from
     # +limit to -limit (a surface of the state space, on and off the path).
+    # At a11 = 0 to round-off (an exactly symmetric state, e.g. planar motion
+    # in the path's plane, which no rotation of first order leaves) it would
+    # command 0 forever; there it keeps the exact law's spin at the limit.
+    symmetric = jnp.abs(chained.a11) <= 1000 * jnp.finfo(chained.a11.dtype).eps * chained.distance
     damped = numerator * chained.a11 / (chained.a11**2 + controller.damping**2 + (controller.damping == 0))
-    omega = jnp.where(controller.damping > 0, saturate(damped, limit, controller.saturation), omega)
+    damped = jnp.where(symmetric, omega, saturate(damped, limit, controller.saturation))
+    omega = jnp.where(controller.damping > 0, damped, omega)
     omega = jnp.where(chained.distance <= controller.dead_zone, jnp.zeros_like(omega), omega)
     return FLCommand(omega=omega, omega_raw=raw, u2=u2, limit=limit, chained=chained)

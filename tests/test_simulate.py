@@ -309,7 +309,7 @@ def test_jit_vmap_of_simulate_equals_the_loop(single_runs):
     batch = q0.shape[0]
     full = lambda value: jnp.full((batch,), value)  # noqa: E731
     controllers = FLController(k1=k1, k2=k2, kappa_hat=full(1.1 * KAPPA), omega_max=full(10.0), dead_zone=full(1e-9),
-                               drill_radius=full(0.0), drill_omega_max=full(1.0))
+                               drill_radius=full(0.0), drill_omega_max=full(1.0), damping=full(0.0))
 
     @jax.jit
     def run(path, q, c, kap):

@@ -124,11 +124,11 @@ def test_loss_gradient_matches_finite_differences_with_and_without_checkpoint():
 
 @pytest.mark.slow
 def test_gradients_finite_at_singular_points():
-    """Needle exactly on a straight (collinear-Bezier) path, rotation saturated."""
+    """Needle exactly on a straight (collinear-Bezier) path, rotation saturated (exact law, no damping)."""
     problem, params = _small_problem(offset_std=0.0)
     problem = tuning.TuningProblem(scenario=problem.scenario, head=problem.head, tail=problem.tail,
                                    uncertainty=tuning.Uncertainty(offset_std=0.0, heading_std=0.0),
-                                   weights=problem.weights, tune="both", batch=2)
+                                   weights=problem.weights, damping=0.0, tune="both", batch=2)
     (value, aux), grad = jax.jit(jax.value_and_grad(
         lambda p: tuning.loss_and_metrics(p, jax.random.key(0), problem), has_aux=True))(params)
     assert np.isfinite(float(value))
