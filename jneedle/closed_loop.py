@@ -138,7 +138,8 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         u = project(path, imaged, u_guess, newton_steps=controller.newton_steps)
         command = fl_omega(path, q_hat, u, controller, v)
         chained = command.chained
-        geometry = path.geometry(u)
+        # The controller's geometry at u, reused for the frame (not recomputed).
+        geometry = chained.geometry
         path_frame = frame_from_geometry(geometry)
         offset = q_hat[:3] - geometry.point
         if noisy:

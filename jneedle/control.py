@@ -173,6 +173,7 @@ class ChainedForm:
         along: ``d.t`` (mm): nonzero only when the projection is clamped at an end.
         tube: ``B = 1 - d.K``; the transform is valid while ``B > 0`` (``|dn| < 1/c``).
         alignment: ``C = e.t``, the cosine between tip and path directions.
+        geometry: the :class:`~jneedle.paths.PathGeometry` at ``u`` it was computed from.
     """
 
     u: jax.Array
@@ -186,6 +187,7 @@ class ChainedForm:
     along: jax.Array
     tube: jax.Array
     alignment: jax.Array
+    geometry: PathGeometry
 
 
 @pytree_dataclass
@@ -233,8 +235,8 @@ def _z3(path: Path, q: jax.Array, u_guess: jax.Array) -> jax.Array:
     return a * b / c
 
 
-def _closed_form_lie(geometry: PathGeometry, q: jax.Array, kappa_hat, v):
-    d, rotation, a, b, c, _, _ = _frame_free_terms(geometry, q)
+def _closed_form_lie(geometry: PathGeometry, q: jax.Array, terms, kappa_hat, v):
+    d, rotation, a, b, c, _, _ = terms
     e, e_theta = rotation[:, 0], rotation[:, 1]
     e_phi = jnp.sin(q[4]) * rotation[:, 2]
     t, k, k_s = geometry.tangent, geometry.curvature_vector, geometry.dcurvature_vector_ds
@@ -277,9 +279,10 @@ def chained_form(
         raise ValueError(f"chained_form: `lie_derivatives` must be one of {LIE_DERIVATIVES}, got {lie_derivatives!r}.")
     u = jnp.asarray(u, q.dtype)
     geometry = path.geometry(u)
-    d, rotation, a, b, c, tube, alignment = _frame_free_terms(geometry, q)
+    terms = _frame_free_terms(geometry, q)
+    d, rotation, a, b, c, tube, alignment = terms
     if lie_derivatives == "closed_form":
-        a11, a12 = _closed_form_lie(geometry, q, kappa_hat, v)
+        a11, a12 = _closed_form_lie(geometry, q, terms, kappa_hat, v)
     else:
         g1 = jnp.concatenate([rotation[:, 0], jnp.stack([jnp.zeros_like(q[0]), jnp.asarray(kappa_hat, q.dtype)])])
         g2 = jnp.zeros_like(q).at[3].set(1)
@@ -298,6 +301,7 @@ def chained_form(
         along=jnp.dot(d, geometry.tangent),
         tube=tube,
         alignment=alignment,
+        geometry=geometry,
     )
 
 
