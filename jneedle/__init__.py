@@ -11,7 +11,8 @@ frame, eq. 8-11), :mod:`jneedle.control` (chained form and FL law, eq. 12-17),
 :mod:`jneedle.closed_loop` (the closed-loop rollout), :mod:`jneedle.metrics`
 (Table I), :mod:`jneedle.obstacles`, :mod:`jneedle.scenarios` (the paper's
 three), :mod:`jneedle.plotting`, :mod:`jneedle.objectives` and :mod:`jneedle.tuning`
-(differentiable tuning, in progress), :mod:`jneedle.io` (atomic writes),
+(differentiable tuning), :mod:`jneedle.scenario_file` (JSON scenarios),
+:mod:`jneedle.checkpoints` (tuning state on disk), :mod:`jneedle.io` (atomic writes),
 :mod:`jneedle.numerics` (NaN-safe operations), :mod:`jneedle.rotations`.
 
 The library never enables float64 by itself: call
@@ -19,7 +20,7 @@ The library never enables float64 by itself: call
 """
 
 from jneedle import (closed_loop, control, frenet, io, metrics, model, numerics, objectives, obstacles, paths,
-                     rotations, scenarios, tuning)
+                     rotations, scenario_file, scenarios, tuning)
 from jneedle.closed_loop import Status, Trajectory, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.frenet import PathErrors, PathFrame, frame, path_errors, project
@@ -28,6 +29,7 @@ from jneedle.model import dynamics, rollout_open_loop, rotation_matrix, step, ti
 from jneedle.objectives import LossWeights
 from jneedle.obstacles import Cylinder, Sphere
 from jneedle.paths import Arc, Bezier, Helix, Line, Path, PathGeometry
+from jneedle.scenario_file import ScenarioFileError, load_scenario
 from jneedle.scenarios import Scenario, paper_scenarios
 
 __version__ = "0.1.0"
@@ -47,6 +49,7 @@ __all__ = [
     "PathFrame",
     "PathGeometry",
     "Scenario",
+    "ScenarioFileError",
     "Sphere",
     "Status",
     "TrackingMetrics",
@@ -59,6 +62,7 @@ __all__ = [
     "frame",
     "frenet",
     "io",
+    "load_scenario",
     "metrics",
     "model",
     "numerics",
@@ -72,6 +76,7 @@ __all__ = [
     "rotation_matrix",
     "rotations",
     "saturate",
+    "scenario_file",
     "scenarios",
     "simulate",
     "simulate_batch",

@@ -87,6 +87,8 @@ class Trajectory:
         u2: ``(N + 1,)`` desired ``dz3/dt`` (mm/s).
         a11: ``(N + 1,)`` (mm/rad).
         a12: ``(N + 1,)`` (mm/s).
+        alignment: ``(N + 1,)`` ``e.t``, cosine between the (estimated) tip direction and
+            the path tangent; the law is singular where it reaches 0.
         active: ``(N + 1,)`` bool, True for rows reached before the trajectory stopped.
         status: ``()`` int, a :class:`Status` code.
     """
@@ -107,6 +109,7 @@ class Trajectory:
     u2: jax.Array
     a11: jax.Array
     a12: jax.Array
+    alignment: jax.Array
     active: jax.Array
     status: jax.Array
 
@@ -121,7 +124,8 @@ class Trajectory:
         return self.status <= Status.reached_end
 
 
-def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, num_steps, checkpoint):
+def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, num_steps, checkpoint,
+             truncate=0):
     dtype = q0.dtype
     kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
     _, u_max = path.domain
@@ -133,6 +137,13 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     def body(carry, inputs):
         q, u_guess, done, status = carry
         k, noise = inputs
+        if truncate:
+            # Truncated backpropagation: every `truncate` steps the carried
+            # state stops the gradient (values unchanged), so gradients only
+            # flow through windows shorter than the loop's chaotic growth.
+            cut = (k > 0) & (jnp.remainder(k, truncate) == 0)
+            q = jnp.where(cut, jax.lax.stop_gradient(q), q)
+            u_guess = jnp.where(cut, jax.lax.stop_gradient(u_guess), u_guess)
         imaged = q[:3] + noise
         q_hat = jnp.concatenate([imaged, jnp.stack([q[3], theta0_hat + controller.kappa_hat * v * k * dt])])
         u = project(path, imaged, u_guess, newton_steps=controller.newton_steps)
@@ -181,6 +192,7 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             u2=command.u2,
             a11=chained.a11,
             a12=chained.a12,
+            alignment=chained.alignment,
             active=~done,
         )
         return carry, row
@@ -196,15 +208,15 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     return Trajectory(status=status, **rows)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate"))
 
 
-@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint"))
+@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, *,
-                   in_axes, num_steps, checkpoint):
+                   in_axes, num_steps, checkpoint, truncate=0):
     def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
         return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
-                        num_steps=num_steps, checkpoint=checkpoint)
+                        num_steps=num_steps, checkpoint=checkpoint, truncate=truncate)
 
     return jax.vmap(single, in_axes=in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
 
@@ -219,6 +231,13 @@ def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
     _validate.check_positive("dt", dt, owner, "s")
     if not _validate.is_count(num_steps, 1):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
+
+
+def _check_truncate(truncate_gradient, owner) -> int:
+    if not _validate.is_count(truncate_gradient, 0):
+        raise ValueError(f"{owner}: `truncate_gradient` must be an int >= 0 (0: exact gradients), "
+                         f"got {truncate_gradient!r}.")
+    return int(truncate_gradient)
 
 
 def _as_dtype(tree: Any, dtype) -> Any:
@@ -261,6 +280,7 @@ def simulate(
     theta0_hat: ArrayLike | None = None,
     position_noise: ArrayLike | None = None,
     checkpoint: bool = False,
+    truncate_gradient: int = 0,
 ) -> Trajectory:
     """Closed-loop FL needle steering along ``path`` for one needle.
 
@@ -280,6 +300,13 @@ def simulate(
             tip position the controller sees (mm).
         checkpoint: ``jax.checkpoint`` the scan body (less memory for gradients
             through long horizons, same values and gradients).
+        truncate_gradient: if > 0, truncated backpropagation: the carried
+            state stops the gradient at steps ``W, 2W, ...`` (``W =
+            truncate_gradient``; values unchanged, gradients with respect to
+            ``q0`` flow through the first window only). The saturated closed loop is chaotic and its exact
+            gradients grow exponentially with the horizon; truncated ones stay
+            bounded, at the price of a bias (effects that outlive a window are
+            dropped). Static.
 
     Returns:
         :class:`Trajectory` with ``num_steps + 1`` rows.
@@ -308,7 +335,8 @@ def simulate(
     path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     return _rollout_jit(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
-                        num_steps=num_steps, checkpoint=bool(checkpoint))
+                        num_steps=num_steps, checkpoint=bool(checkpoint),
+                        truncate=_check_truncate(truncate_gradient, "simulate"))
 
 
 def simulate_batch(
@@ -324,6 +352,7 @@ def simulate_batch(
     theta0_hat: ArrayLike | None = None,
     position_noise: ArrayLike | None = None,
     checkpoint: bool = False,
+    truncate_gradient: int = 0,
 ) -> Trajectory:
     """:func:`simulate` for a batch of needles, by one ``jax.vmap``.
 
@@ -367,4 +396,5 @@ def simulate_batch(
     path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     return _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
-                          in_axes=in_axes, num_steps=num_steps, checkpoint=bool(checkpoint))
+                          in_axes=in_axes, num_steps=num_steps, checkpoint=bool(checkpoint),
+                          truncate=_check_truncate(truncate_gradient, "simulate_batch"))

@@ -12,9 +12,18 @@ Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
   ``T softplus((margin - clearance) / T)`` (mm), ~0 once the clearance
   exceeds the margin by a few T;
 * effort: mean of ``(omega / omega_max)^2`` (spinning drills tissue);
-* path curvature: mean over the path of ``softplus((c - c_max) / c_max)``,
-  so that the path stays within what the reduced model can follow and
-  the path transform stays valid (``|dn| < 1/c``).
+* alignment: the hinge ``T_a softplus((C_min - C_soft) / T_a)`` on the soft
+  minimum ``C_soft`` over the rows of ``C = e.t``, the cosine between the tip
+  direction and the path tangent. The FL law is singular at ``C = 0``
+  (eq. 17 divides by it) and a trajectory that gets there stops with status
+  ``singular_controller``; a path that keeps ``C`` away from 0 for every
+  plant in the batch is one the needle can follow to the end. (In the
+  paper's obstacle scenario the needle's angle grows to ~1 rad while the
+  arc's tangent falls to -0.57 rad: a plant 8 % stiffer than nominal gets
+  there before the target.)
+* path curvature: mean over the path of the smooth hinge
+  ``h softplus((c / c_max - 1) / h)``, ~0 below ``c_max``, so that the path
+  transform stays valid for the tube ``|dn| < 1/c`` the needle needs.
 
 :class:`LossWeights` combines them; :func:`loss_terms` returns all of them.
 """
@@ -37,6 +46,7 @@ __all__ = [
     "curvature_penalty",
     "effort",
     "loss_terms",
+    "soft_alignment",
     "soft_clearance",
     "target_loss",
     "total_loss",
@@ -57,9 +67,12 @@ class LossWeights:
         margin: required clearance from every obstacle surface (mm).
         softness: softness length T of the soft-min and the hinge (mm).
         curvature_max: path curvature above which the penalty grows (1/mm).
+        alignment: weight of the alignment hinge.
+        alignment_min: required smallest cosine ``e.t`` between tip and path tangent.
+        alignment_softness: softness ``T_a`` of the alignment soft-min and hinge.
     """
 
-    tracking: Any = 1.0
+    tracking: Any = 10.0
     target: Any = 1.0
     clearance: Any = 10.0
     effort: Any = 1e-3
@@ -67,6 +80,9 @@ class LossWeights:
     margin: Any = 2.0
     softness: Any = 0.5
     curvature_max: Any = 0.02
+    alignment: Any = 1.0
+    alignment_min: Any = 0.2
+    alignment_softness: Any = 0.02
 
 
 def _weights(trajectory: Trajectory) -> jax.Array:
@@ -113,12 +129,22 @@ def effort(trajectory: Trajectory, omega_max: ArrayLike) -> jax.Array:
     return jnp.sum(weights * (trajectory.omega / omega_max) ** 2) / jnp.maximum(jnp.sum(weights), 1)
 
 
-def curvature_penalty(path: Path, curvature_max: ArrayLike, num: int = 33) -> jax.Array:
-    """Mean over ``num`` parameter values of ``softplus((c - c_max) / c_max) - softplus(-1)``, >= ~0."""
+def soft_alignment(trajectory: Trajectory, softness: ArrayLike = 0.02) -> jax.Array:
+    """Smooth minimum over the active rows of ``C = e.t`` (``-T logsumexp(-C / T)``)."""
+    alignment = jnp.where(trajectory.active, trajectory.alignment, 1e3)
+    return -softness * jax.nn.logsumexp(-alignment / softness)
+
+
+def curvature_penalty(path: Path, curvature_max: ArrayLike, num: int = 33, sharpness: float = 0.05) -> jax.Array:
+    """Mean over ``num`` parameter values of ``h softplus((c / c_max - 1) / h)`` (dimensionless).
+
+    A smooth hinge of width ``h = sharpness``: ``< 1e-5`` wherever ``c <=
+    c_max / 2``, ``c / c_max - 1`` once ``c`` exceeds ``c_max`` by a few ``h``.
+    """
     u_min, u_max = path.domain
     curvatures = jax.vmap(lambda u: path.geometry(u).curvature)(jnp.linspace(u_min, u_max, num))
-    excess = (curvatures - curvature_max) / curvature_max
-    return jnp.mean(jax.nn.softplus(excess) - jax.nn.softplus(-1.0 + 0 * excess))
+    excess = curvatures / curvature_max - 1
+    return jnp.mean(sharpness * jax.nn.softplus(excess / sharpness))
 
 
 def loss_terms(
@@ -134,16 +160,20 @@ def loss_terms(
 
     Returns:
         dict with ``tracking`` (mm^2), ``target`` (mm^2), ``clearance_penalty``
-        (mm), ``effort``, ``curvature`` and ``soft_clearance`` (mm).
+        (mm), ``effort``, ``curvature``, ``alignment_penalty``, and the soft minima
+        ``soft_clearance`` (mm) and ``soft_alignment``.
     """
     clearance = soft_clearance(trajectory, obstacles, weights.softness)
+    alignment = soft_alignment(trajectory, weights.alignment_softness)
     return {
         "tracking": tracking_loss(trajectory),
         "target": target_loss(trajectory, target),
         "clearance_penalty": clearance_penalty(clearance, weights.margin, weights.softness),
         "effort": effort(trajectory, omega_max),
         "curvature": curvature_penalty(path, weights.curvature_max),
+        "alignment_penalty": clearance_penalty(alignment, weights.alignment_min, weights.alignment_softness),
         "soft_clearance": clearance,
+        "soft_alignment": alignment,
     }
 
 
@@ -155,4 +185,5 @@ def total_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:
         + weights.clearance * terms["clearance_penalty"]
         + weights.effort * terms["effort"]
         + weights.curvature * terms["curvature"]
+        + weights.alignment * terms["alignment_penalty"]
     )

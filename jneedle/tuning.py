@@ -40,6 +40,7 @@ import optax
 
 from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
+from jneedle.checkpoints import TuningState
 from jneedle.closed_loop import Trajectory, simulate_batch
 from jneedle.control import FLController
 from jneedle.objectives import LossWeights, loss_terms, total_loss
@@ -53,12 +54,16 @@ __all__ = [
     "bezier_from_path",
     "controller_from_params",
     "evaluate",
+    "held_out_metrics",
     "initial_params",
     "loss_and_metrics",
     "make_optimizer",
     "make_update",
+    "optimize",
     "path_from_params",
+    "problem_from_scenario",
     "sample_conditions",
+    "step_key",
 ]
 
 #: What :class:`TuningProblem` may tune.
@@ -154,6 +159,8 @@ class TuningProblem:
         tune: ``"gains"``, ``"path"`` or ``"both"`` (static).
         batch: uncertainty samples per step (static).
         checkpoint: ``jax.checkpoint`` the rollout's scan body (static).
+        truncate_gradient: truncated backpropagation window in steps, 0 for
+            exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
     """
 
     scenario: Scenario
@@ -165,6 +172,56 @@ class TuningProblem:
     tune: str = static_field(default="both")
     batch: int = static_field(default=8)
     checkpoint: bool = static_field(default=True)
+    truncate_gradient: int = static_field(default=0)
+
+
+def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None = None,
+                          weights: LossWeights | None = None, tune: str = "both", batch: int = 8,
+                          degree: int = 5, fix_end: bool = True, damping: float = 0.01,
+                          truncate_gradient: int = 200, checkpoint: bool = True
+                          ) -> tuple[TuningProblem, dict[str, Any]]:
+    """A :class:`TuningProblem` and its starting parameters for a scenario.
+
+    The scenario's path becomes the starting Bezier (itself if it is one,
+    else :func:`bezier_from_path` of ``degree``), the starting gains are the
+    scenario's ``k1``, ``k2``.
+
+    Args:
+        scenario: the :class:`~jneedle.scenarios.Scenario` to tune.
+        uncertainty: default :class:`Uncertainty` ().
+        weights: default :class:`~jneedle.objectives.LossWeights` ().
+        tune: ``"gains"``, ``"path"`` or ``"both"``.
+        batch: uncertainty samples per step.
+        degree: Bezier degree when the path is not a Bezier (>= 3).
+        fix_end: keep the path's last point (the target) fixed.
+        damping: the controller's damped inversion (mm/rad), see :class:`TuningProblem`.
+        truncate_gradient: truncated-backpropagation window (steps, 0: exact
+            gradients). At the paper's stiff gains the exact gradient through
+            20,000 steps reaches ~1e15 (chaotic spinning); 200 steps (2 mm of
+            insertion, several closed-loop time constants) keeps it ~1e-2.
+        checkpoint: ``jax.checkpoint`` the scan body.
+
+    Raises:
+        ValueError: an invalid choice, before anything is traced.
+    """
+    if tune not in TUNE_CHOICES:
+        raise ValueError(f"problem_from_scenario: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
+    if not (isinstance(batch, int) and batch >= 1):
+        raise ValueError(f"problem_from_scenario: `batch` must be an int >= 1, got {batch!r}.")
+    if not (isinstance(truncate_gradient, int) and truncate_gradient >= 0):
+        raise ValueError(f"problem_from_scenario: `truncate_gradient` must be an int >= 0, got {truncate_gradient!r}.")
+    if not damping >= 0:
+        raise ValueError(f"problem_from_scenario: `damping` must be >= 0 (mm/rad), got {damping!r}.")
+    bezier = scenario.path if isinstance(scenario.path, Bezier) else bezier_from_path(scenario.path, degree, fix_end)
+    points = jnp.asarray(bezier.control_points, jnp.asarray(scenario.q0).dtype)
+    if points.shape[0] < (4 if fix_end else 3):
+        raise ValueError(f"problem_from_scenario: the Bezier needs at least {4 if fix_end else 3} control points "
+                         f"to have a free one, got {points.shape[0]}.")
+    problem = TuningProblem(scenario=scenario, head=points[:2], tail=points[-1:] if fix_end else points[:0],
+                            uncertainty=Uncertainty() if uncertainty is None else uncertainty,
+                            weights=LossWeights() if weights is None else weights, damping=damping, tune=tune,
+                            batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient)
+    return problem, initial_params(Bezier(points), scenario.k1, scenario.k2, fix_end)
 
 
 def initial_params(problem_path: Bezier, k1: float, k2: float, fix_end: bool = True) -> dict[str, Any]:
@@ -190,22 +247,28 @@ def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, sa
                         saturation=saturation, lie_derivatives=lie_derivatives)
 
 
-def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, checkpoint: bool):
-    scenario = problem.scenario
-    conditions = sample_conditions(key, scenario, problem.uncertainty, batch)
-    path = path_from_params(problem, params)
-    controller = controller_from_params(problem, params, saturation=saturation)
-    trajectories = simulate_batch(
+def _simulate(scenario: Scenario, path: Path, controller: FLController, conditions: dict, **kwargs) -> Trajectory:
+    return simulate_batch(
         path, conditions["q0"], controller, kappa=conditions["kappa"], num_steps=scenario.num_steps,
         v=scenario.v, dt=scenario.dt, target_depth=scenario.target_depth, theta0_hat=scenario.q0[4],
-        position_noise=conditions["noise"], checkpoint=checkpoint)
+        position_noise=conditions["noise"], **kwargs)
+
+
+def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, checkpoint: bool,
+              truncate_gradient: int = 0):
+    conditions = sample_conditions(key, problem.scenario, problem.uncertainty, batch)
+    path = path_from_params(problem, params)
+    controller = controller_from_params(problem, params, saturation=saturation)
+    trajectories = _simulate(problem.scenario, path, controller, conditions, checkpoint=checkpoint,
+                             truncate_gradient=truncate_gradient)
     return path, trajectories
 
 
 def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProblem):
     """The batch-mean loss and its terms (smooth saturation), for ``jax.value_and_grad(..., has_aux=True)``."""
     scenario = problem.scenario
-    path, trajectories = _rollouts(problem, params, key, problem.batch, "smooth", problem.checkpoint)
+    path, trajectories = _rollouts(problem, params, key, problem.batch, "smooth", problem.checkpoint,
+                                   problem.truncate_gradient)
     terms = jax.vmap(lambda t: loss_terms(path, t, target=scenario.target, obstacles=scenario.obstacles,
                                           omega_max=scenario.omega_max, weights=problem.weights))(trajectories)
     mean_terms = jax.tree.map(jnp.mean, terms)
@@ -214,6 +277,8 @@ def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProb
     aux["rmse"] = jnp.mean(jax.vmap(_metrics.rmse)(trajectories))
     aux["target_error"] = jnp.mean(jax.vmap(lambda t: _metrics.target_error(t, scenario.target))(trajectories))
     aux["clearance"] = jnp.min(jax.vmap(lambda t: _metrics.clearance(t, scenario.obstacles))(trajectories))
+    aux["alignment"] = jnp.min(jnp.where(trajectories.active, trajectories.alignment, jnp.inf))
+    aux["success"] = jnp.mean(trajectories.succeeded.astype(loss.dtype))
     aux["k1"] = jnp.exp(params["gains"]["log_k1"])
     aux["k2"] = jnp.exp(params["gains"]["log_k2"])
     return loss, aux
@@ -243,21 +308,93 @@ def make_update(problem: TuningProblem, optimizer: optax.GradientTransformation)
     return update
 
 
-def evaluate(problem: TuningProblem, params: dict[str, Any], key: jax.Array, batch: int) -> tuple[dict, Trajectory]:
-    """Held-out metrics with the real (hard-saturated) controller: means, and the worst clearance.
+def held_out_metrics(scenario: Scenario, path: Path, controller: FLController, uncertainty: Uncertainty,
+                     key: jax.Array, batch: int) -> tuple[dict, Trajectory]:
+    """Metrics of any path and controller on ``batch`` uncertainty samples drawn from ``key``.
+
+    The same ``key`` and ``batch`` give the same samples whatever the path and
+    controller, so untuned and tuned results compare on the same needles.
 
     Returns:
-        ``(metrics, trajectories)``; metrics has ``rmse``, ``target_error``,
-        ``max_abs_e_y``, ``max_abs_e_z`` and ``saturated_fraction`` (batch means),
-        ``clearance`` (batch minimum, mm), ``success`` (fraction ok or reached end).
+        ``(metrics, trajectories)``; metrics (floats, mm) has ``rmse``,
+        ``target_error``, ``max_abs_e_y``, ``max_abs_e_z`` and
+        ``saturated_fraction`` (means over the batch), ``rmse_worst`` and
+        ``target_error_worst`` (maxima), ``clearance`` (the batch's minimum),
+        ``success`` (fraction with status ok or reached end) and
+        ``statuses`` (count per :class:`~jneedle.closed_loop.Status` name).
+        A member that failed is included with the rows it ran.
     """
-    scenario = problem.scenario
-    path, trajectories = _rollouts(problem, params, key, batch, "hard", False)
+    from jneedle.closed_loop import Status
+
+    conditions = sample_conditions(key, scenario, uncertainty, batch)
+    trajectories = _simulate(scenario, path, controller, conditions)
     summary = jax.vmap(lambda t: _metrics.tracking_metrics(path, t, target=scenario.target,
                                                            obstacles=scenario.obstacles,
                                                            omega_max=scenario.omega_max))(trajectories)
     result = {name: float(jnp.mean(getattr(summary, name)))
               for name in ("rmse", "target_error", "max_abs_e_y", "max_abs_e_z", "saturated_fraction")}
+    result["rmse_worst"] = float(jnp.max(summary.rmse))
+    result["target_error_worst"] = float(jnp.max(summary.target_error))
     result["clearance"] = float(jnp.min(summary.clearance))
     result["success"] = float(jnp.mean(trajectories.succeeded))
+    codes = np.asarray(trajectories.status)
+    result["statuses"] = {status.name: int(np.sum(codes == status)) for status in Status if np.any(codes == status)}
     return result, trajectories
+
+
+def evaluate(problem: TuningProblem, params: dict[str, Any], key: jax.Array, batch: int) -> tuple[dict, Trajectory]:
+    """:func:`held_out_metrics` of the current parameters with the real (hard-saturated) controller."""
+    return held_out_metrics(problem.scenario, path_from_params(problem, params),
+                            controller_from_params(problem, params, saturation="hard"), problem.uncertainty, key,
+                            batch)
+
+
+def step_key(key: jax.Array, step: int) -> jax.Array:
+    """The training key of optimizer step ``step``: ``fold_in(key, step)``.
+
+    A function of the step alone, so a resumed run draws the same batches as
+    an uninterrupted one.
+    """
+    return jax.random.fold_in(key, step)
+
+
+def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array,
+             callback: Callable | None = None, checkpoint_every: int = 0,
+             save: Callable | None = None) -> TuningState:
+    """Runs ``update`` from ``state.step`` to ``steps``; resumable, interruptible.
+
+    Args:
+        update: from :func:`make_update`.
+        state: a :class:`~jneedle.checkpoints.TuningState` (step 0 for a new run,
+            or one loaded from a checkpoint).
+        steps: total number of steps of the run.
+        key: the run's training key; step ``k`` uses :func:`step_key` ``(key, k)``.
+        callback: ``callback(state, metrics)`` after each step (progress lines).
+        checkpoint_every: call ``save(state)`` every this many steps (0: never);
+            ``save`` is also called after the last step and on ``KeyboardInterrupt``
+            (then re-raised), so an interrupted run can resume where it stopped.
+        save: ``save(state)``, e.g. :func:`~jneedle.checkpoints.save_checkpoint` bound to a file.
+
+    Returns:
+        The final state; ``history`` has one dict of floats per step.
+    """
+    params, opt_state, history = state.params, state.opt_state, list(state.history)
+    step = state.step
+    try:
+        while step < steps:
+            params, opt_state, metrics = update(params, opt_state, step_key(key, step))
+            metrics = {name: float(value) for name, value in metrics.items()}
+            step += 1
+            history.append(metrics)
+            state = TuningState(step=step, params=params, opt_state=opt_state, history=tuple(history))
+            if callback is not None:
+                callback(state, metrics)
+            if save is not None and checkpoint_every and step % checkpoint_every == 0 and step < steps:
+                save(state)
+    except KeyboardInterrupt:
+        if save is not None:
+            save(state)
+        raise
+    if save is not None:
+        save(state)
+    return state

@@ -816,6 +816,39 @@ def test_forward_derivative_with_autodiff_lie_derivatives():
     np.testing.assert_allclose(float(derivative), _central_difference(loss, params, direction, 1e-4), rtol=1e-4)
 
 
+@pytest.mark.slow
+def test_truncated_gradient_is_the_gradient_of_the_last_window():
+    """With window W, d(final state)/d(gains) is that of a fresh rollout from the last cut's (fixed) state."""
+    line = _x_line()
+    q0 = jnp.array([0.0, 0.4, -0.3, 0.2, 0.05])
+    num_steps, window = 260, 100
+
+    def final(gains, start, steps, theta0_hat, truncate):
+        controller = FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA)
+        trajectory = simulate(line, start, controller, kappa=KAPPA, num_steps=steps, theta0_hat=theta0_hat,
+                              truncate_gradient=truncate)
+        return trajectory.final_state[:3]
+
+    gains = jnp.array([0.05, 0.4])
+    truncated = jax.jacobian(lambda g: final(g, q0, num_steps, q0[4], window))(gains)
+    exact = jax.jacobian(lambda g: final(g, q0, num_steps, q0[4], 0))(gains)
+    longer = jax.jacobian(lambda g: final(g, q0, num_steps, q0[4], num_steps + 1))(gains)
+    np.testing.assert_allclose(longer, exact, rtol=1e-12, atol=1e-15)  # no cut inside the horizon
+    # The reference: a new rollout from the state at step 200, with the controller's theta estimate there.
+    cut = 2 * window
+    full = simulate(line, q0, FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA), kappa=KAPPA,
+                    num_steps=num_steps)
+    start = full.state[cut]
+    theta_hat = q0[4] + 1.1 * KAPPA * 1.0 * cut * 0.01
+    reference = jax.jacobian(lambda g: final(g, start, num_steps - cut, theta_hat, 0))(gains)
+    np.testing.assert_allclose(truncated, reference, rtol=1e-7, atol=1e-12)
+    assert not np.allclose(truncated, exact, rtol=1e-3)
+    values = [final(gains, q0, num_steps, q0[4], w) for w in (0, window)]
+    np.testing.assert_array_equal(values[0], values[1])  # values are untouched
+    with pytest.raises(ValueError, match="truncate_gradient"):
+        final(gains, q0, 10, q0[4], -1)
+
+
 # ----------------------------------------------------------------------------- 12. validation
 
 

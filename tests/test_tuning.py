@@ -48,7 +48,7 @@ def _trajectory_through(points):
     state = jnp.concatenate([points, jnp.zeros((n, 2))], axis=1)
     return jneedle.Trajectory(time=zeros, state=state, state_estimate=state, omega=zeros, omega_raw=zeros, u=zeros,
                               s=zeros, dn=zeros, db=zeros, distance=zeros, z2=zeros, z3=zeros, u1=zeros, u2=zeros,
-                              a11=zeros, a12=zeros, active=jnp.ones(n, bool), status=jnp.asarray(1))
+                              a11=zeros, a12=zeros, alignment=zeros + 1, active=jnp.ones(n, bool), status=jnp.asarray(1))
 
 
 def test_soft_clearance_bounds_the_true_minimum():
@@ -159,3 +159,10 @@ def test_optimizer_rejects_unknown_choice():
     with pytest.raises(ValueError, match="`tune`"):
         tuning.make_optimizer("everything")
     assert isinstance(tuning.make_optimizer("both"), optax.GradientTransformation)
+
+
+def test_curvature_penalty_is_a_hinge_at_the_limit():
+    arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=100.0, length=50.0)  # c = 0.01
+    assert float(objectives.curvature_penalty(arc, 0.02)) < 1e-5
+    np.testing.assert_allclose(float(objectives.curvature_penalty(arc, 0.005)), 1.0, rtol=1e-6)  # c / c_max - 1
+    np.testing.assert_allclose(float(objectives.curvature_penalty(arc, 0.01)), 0.05 * math.log(2), rtol=1e-9)

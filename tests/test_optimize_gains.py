@@ -1,0 +1,156 @@
+"""The tuning script: bad input exits 2 with one line, outputs are never overwritten, resume is exact."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jneedle import checkpoints
+
+SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "tuning", "optimize_gains.py")
+sys.path.insert(0, os.path.dirname(SCRIPT))
+import optimize_gains  # noqa: E402
+
+
+def _short_scenario(tmp_path, num_steps=300):
+    """The obstacle example cut to a short horizon (3 mm of insertion)."""
+    with open("examples/scenarios/obstacle.json") as handle:
+        data = json.load(handle)
+    data["num_steps"] = num_steps
+    data["name"] = "short"
+    filename = tmp_path / "short.json"
+    filename.write_text(json.dumps(data))
+    return str(filename)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600)
+
+
+def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
+    with open("examples/scenarios/obstacle.json") as handle:
+        data = json.load(handle)
+    data["obstacles"][0]["radius"] = -5.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    result = _run("--scenario", str(bad), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "`obstacles[0].radius`: must be > 0" in lines[0], result.stderr
+    assert not (tmp_path / "out").exists()
+    missing = _run("--scenario", str(tmp_path / "none.json"))
+    assert missing.returncode == 2 and "cannot read the scenario file" in missing.stderr
+
+
+def test_bad_flags_exit_2(tmp_path):
+    for flags in (["--steps", "-1"], ["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"]):
+        result = _run(*flags)
+        assert result.returncode == 2, flags
+        assert "error" in result.stderr
+
+
+def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypatch):
+    out = tmp_path / "taken"
+    out.mkdir()
+    (out / "result.json").write_text("{}")
+    result = _run("--out", str(out), "--steps", "0")
+    assert result.returncode == 2 and "refusing to overwrite" in result.stderr
+    assert (out / "result.json").read_text() == "{}"
+    args = optimize_gains.parse_args([])
+    monkeypatch.chdir(tmp_path)
+    first = optimize_gains.choose_out(args, "case")
+    os.makedirs(first)
+    assert optimize_gains.choose_out(args, "case") == first + "-2"
+
+
+def _tune(tmp_path, out, *extra):
+    scenario = _short_scenario(tmp_path)
+    return optimize_gains.main(["--scenario", scenario, "--x64", "--steps", "6", "--batch", "2",
+                                "--eval-batch", "2", "--checkpoint-every", "2", "--no-plots",
+                                "--out", str(out), *extra])
+
+
+@pytest.mark.slow
+def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
+    assert _tune(tmp_path, tmp_path / "straight") == 0
+    reference = json.loads((tmp_path / "straight" / "result.json").read_text())
+
+    # Ctrl-C after step 3: a checkpoint is saved and the message says how to resume.
+    original = optimize_gains.progress_line
+
+    def interrupt(state, *args):
+        if state.step == 3:
+            raise KeyboardInterrupt
+        return original(state, *args)
+
+    monkeypatch.setattr(optimize_gains, "progress_line", interrupt)
+    assert _tune(tmp_path, tmp_path / "broken") == 130
+    message = capsys.readouterr().err
+    assert "interrupted after step 3" in message and "--resume" in message
+    monkeypatch.setattr(optimize_gains, "progress_line", original)
+    assert not (tmp_path / "broken" / "result.json").exists()
+
+    assert _tune(tmp_path, tmp_path / "broken", "--resume") == 0
+    resumed = json.loads((tmp_path / "broken" / "result.json").read_text())
+    assert resumed["parameters"] == reference["parameters"]
+    assert resumed["loss_history"] == reference["loss_history"]
+    assert resumed["held_out"] == reference["held_out"]
+    assert len(resumed["loss_history"]) == 6
+
+
+@pytest.mark.slow
+def test_resume_refuses_another_configuration(tmp_path, capsys):
+    assert _tune(tmp_path, tmp_path / "run") == 0
+    with pytest.raises(SystemExit) as exit_info:
+        _tune(tmp_path, tmp_path / "run", "--resume", "--seed", "1")
+    assert exit_info.value.code == 2
+    assert "another configuration" in capsys.readouterr().err
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    import jax.numpy as jnp
+    import optax
+
+    params = {"a": jnp.arange(3.0), "b": {"c": jnp.asarray(2.5, jnp.float32)}}
+    optimizer = optax.adam(0.1)
+    state = checkpoints.TuningState(step=7, params=params, opt_state=optimizer.init(params),
+                                    history=({"loss": 1.0},))
+    filename = tmp_path / "c.npz"
+    checkpoints.save_checkpoint(filename, state, "run-1")
+    loaded = checkpoints.load_checkpoint(filename, params, optimizer.init(params), "run-1")
+    assert loaded.step == 7 and loaded.history == ({"loss": 1.0},)
+    for a, b in zip(*(jax_leaves(x) for x in ((state.params, state.opt_state), (loaded.params, loaded.opt_state)))):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(checkpoints.CheckpointError, match="another configuration"):
+        checkpoints.load_checkpoint(filename, params, optimizer.init(params), "run-2")
+    other = {"a": jnp.arange(4.0), "b": {"c": jnp.asarray(2.5, jnp.float32)}}
+    with pytest.raises(checkpoints.CheckpointError, match="array 0"):
+        checkpoints.load_checkpoint(filename, other, optimizer.init(other), "run-1")
+    (tmp_path / "junk.npz").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoints.CheckpointError, match="cannot read"):
+        checkpoints.load_checkpoint(tmp_path / "junk.npz", params, optimizer.init(params), "run-1")
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(leaf) for leaf in jax.tree.leaves(tree)]
+
+
+@pytest.mark.slow
+def test_smoke_run_of_the_default_scenario(tmp_path):
+    """What CI promises: the default job end to end (3 steps, 4 needles), every output written."""
+    result = _run("--steps", "3", "--batch", "4", "--eval-batch", "4", "--out", str(tmp_path / "smoke"))
+    assert result.returncode == 0, result.stderr
+    assert "step    3/3" in result.stdout and "held-out batch of 4" in result.stdout
+    files = set(os.listdir(tmp_path / "smoke"))
+    assert {"config.json", "checkpoint.npz", "result.json", "paths.png", "loss.png"} <= files
+    data = json.loads((tmp_path / "smoke" / "result.json").read_text())
+    assert len(data["loss_history"]) == 3
+    for row in ("untuned_paper", "initial", "tuned", "tuned_exact_law"):
+        assert np.isfinite(data["held_out"][row]["rmse"])
+    assert data["scenario"]["name"] == "obstacle"
