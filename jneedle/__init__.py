@@ -19,8 +19,8 @@ The library never enables float64 by itself: call
 ``jax.config.update("jax_enable_x64", True)`` before using JAX for float64.
 """
 
-from jneedle import (closed_loop, control, frenet, io, metrics, model, numerics, objectives, obstacles, paths,
-                     rotations, scenario_file, scenarios, tuning)
+from jneedle import (checkpoints, closed_loop, control, frenet, io, metrics, model, numerics, objectives, obstacles,
+                     paths, rotations, scenario_file, scenarios, tuning)
 from jneedle.closed_loop import Status, Trajectory, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.frenet import PathErrors, PathFrame, frame, path_errors, project
@@ -55,6 +55,7 @@ __all__ = [
     "TrackingMetrics",
     "Trajectory",
     "chained_form",
+    "checkpoints",
     "closed_loop",
     "control",
     "dynamics",

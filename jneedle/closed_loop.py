@@ -70,6 +70,10 @@ class Status(enum.IntEnum):
 class Trajectory:
     """A closed-loop rollout; every array has ``num_steps + 1`` rows (row k: time k dt).
 
+    With ``save_every = se > 1`` the rows are those of steps ``0, se, 2 se, ...``
+    up to the first multiple of ``se`` at or beyond ``num_steps`` (``N`` below
+    stands for the number of rows less one).
+
     Attributes:
         time: ``(N + 1,)`` time (s).
         state: ``(N + 1, 5)`` true state (x, y, z mm; phi, theta rad).
@@ -125,7 +129,7 @@ class Trajectory:
 
 
 def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, num_steps, checkpoint,
-             truncate=0):
+             truncate=0, save_every=1):
     dtype = q0.dtype
     kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
     _, u_max = path.domain
@@ -200,23 +204,42 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     if checkpoint:
         body = jax.checkpoint(body)
     init = (q0, u_start, jnp.asarray(False), jnp.asarray(Status.ok, jnp.int32))
-    steps = jnp.arange(num_steps + 1, dtype=dtype)
-    (_, _, _, status), rows = jax.lax.scan(body, init, (steps, position_noise))
+    # Rows are saved every `save_every` steps, at k = 0, se, ..., M with M the
+    # multiple of se at or above num_steps; steps past num_steps are frozen
+    # no-ops, so the last row holds the final state. Between saved rows an
+    # inner scan keeps only the carry, and XLA drops the unused row fields.
+    chunks = -(-num_steps // save_every)
+    total = chunks * save_every
+    steps = jnp.arange(total + 1, dtype=dtype)
+    noise = jnp.concatenate([position_noise, jnp.zeros((total - num_steps, 3), dtype)])
+    if save_every == 1:
+        (_, _, _, status), rows = jax.lax.scan(body, init, (steps, noise))
+    else:
+        def chunk(carry, inputs):
+            chunk_steps, chunk_noise = inputs
+            carry, row = body(carry, (chunk_steps[0], chunk_noise[0]))
+            carry, _ = jax.lax.scan(lambda c, x: (body(c, x)[0], None), carry, (chunk_steps[1:], chunk_noise[1:]))
+            return carry, row
+
+        carry, rows = jax.lax.scan(chunk, init, (steps[:-1].reshape(chunks, save_every),
+                                                 noise[:-1].reshape(chunks, save_every, 3)))
+        (_, _, _, status), last = body(carry, (steps[-1], noise[-1]))
+        rows = jax.tree.map(lambda rows, last: jnp.concatenate([rows, last[None]]), rows, last)
     # Arc lengths after the loop, vectorized: a Bezier's needs a quadrature,
     # and nothing inside the loop depends on it.
     rows["s"] = jax.vmap(path.arc_length)(rows["u"])
     return Trajectory(status=status, **rows)
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate", "save_every"))
 
 
-@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate"))
+@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate", "save_every"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, *,
-                   in_axes, num_steps, checkpoint, truncate=0):
+                   in_axes, num_steps, checkpoint, truncate=0, save_every=1):
     def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
         return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
-                        num_steps=num_steps, checkpoint=checkpoint, truncate=truncate)
+                        num_steps=num_steps, checkpoint=checkpoint, truncate=truncate, save_every=save_every)
 
     return jax.vmap(single, in_axes=in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
 
@@ -238,6 +261,12 @@ def _check_truncate(truncate_gradient, owner) -> int:
         raise ValueError(f"{owner}: `truncate_gradient` must be an int >= 0 (0: exact gradients), "
                          f"got {truncate_gradient!r}.")
     return int(truncate_gradient)
+
+
+def _check_save_every(save_every, owner) -> int:
+    if not _validate.is_count(save_every, 1):
+        raise ValueError(f"{owner}: `save_every` must be an int >= 1, got {save_every!r}.")
+    return int(save_every)
 
 
 def _as_dtype(tree: Any, dtype) -> Any:
@@ -281,6 +310,7 @@ def simulate(
     position_noise: ArrayLike | None = None,
     checkpoint: bool = False,
     truncate_gradient: int = 0,
+    save_every: int = 1,
 ) -> Trajectory:
     """Closed-loop FL needle steering along ``path`` for one needle.
 
@@ -307,6 +337,12 @@ def simulate(
             gradients grow exponentially with the horizon; truncated ones stay
             bounded, at the price of a bias (effects that outlive a window are
             dropped). Static.
+        save_every: keep every ``save_every``-th row (static): rows at steps
+            ``0, se, 2 se, ..., M`` with ``M`` the first multiple of ``se`` at or
+            beyond ``num_steps`` (the last row is the final state). Long
+            horizons and large batches need far less memory; ``save_every =
+            num_steps`` keeps the start and the end only. The dynamics are
+            unchanged: the same states at the saved steps.
 
     Returns:
         :class:`Trajectory` with ``num_steps + 1`` rows.
@@ -336,7 +372,8 @@ def simulate(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     return _rollout_jit(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
                         num_steps=num_steps, checkpoint=bool(checkpoint),
-                        truncate=_check_truncate(truncate_gradient, "simulate"))
+                        truncate=_check_truncate(truncate_gradient, "simulate"),
+                        save_every=_check_save_every(save_every, "simulate"))
 
 
 def simulate_batch(
@@ -353,6 +390,7 @@ def simulate_batch(
     position_noise: ArrayLike | None = None,
     checkpoint: bool = False,
     truncate_gradient: int = 0,
+    save_every: int = 1,
 ) -> Trajectory:
     """:func:`simulate` for a batch of needles, by one ``jax.vmap``.
 
@@ -397,4 +435,5 @@ def simulate_batch(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     return _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
                           in_axes=in_axes, num_steps=num_steps, checkpoint=bool(checkpoint),
-                          truncate=_check_truncate(truncate_gradient, "simulate_batch"))
+                          truncate=_check_truncate(truncate_gradient, "simulate_batch"),
+                          save_every=_check_save_every(save_every, "simulate_batch"))

@@ -8,11 +8,12 @@ POSIX), and ``fsync``s the folder so that the rename itself is durable.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from typing import Any
 
-__all__ = ["write_bytes_atomic", "write_json_atomic"]
+__all__ = ["json_safe", "write_bytes_atomic", "write_json_atomic"]
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -43,6 +44,20 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
         os.close(directory)
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (a clearance of ``inf`` without obstacles) as ``None``.
+
+    Strict JSON has no NaN or infinity; ``null`` keeps the file readable by any parser.
+    """
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {key: json_safe(value) for key, value in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(value) for value in obj]
+    return obj
+
+
 def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int = 2) -> None:
-    """Writes ``obj`` as JSON to ``path`` atomically."""
-    write_bytes_atomic(path, (json.dumps(obj, indent=indent) + "\n").encode())
+    """Writes ``obj`` as strict JSON (:func:`json_safe`) to ``path`` atomically."""
+    write_bytes_atomic(path, (json.dumps(json_safe(obj), indent=indent, allow_nan=False) + "\n").encode())

@@ -11,7 +11,8 @@ Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
   shaft lies on the tip's past trajectory), and the hinge
   ``T softplus((margin - clearance) / T)`` (mm), ~0 once the clearance
   exceeds the margin by a few T;
-* effort: mean of ``(omega / omega_max)^2`` (spinning drills tissue);
+* effort: mean of ``(omega / omega_max)^2`` (spinning drills tissue), and
+  the smooth time at saturation, mean of ``sigmoid((|omega_raw| / omega_max - 1) / h)``;
 * alignment: the hinge ``T_a softplus((C_min - C_soft) / T_a)`` on the soft
   minimum ``C_soft`` over the rows of ``C = e.t``, the cosine between the tip
   direction and the path tangent. The FL law is singular at ``C = 0``
@@ -46,6 +47,7 @@ __all__ = [
     "curvature_penalty",
     "effort",
     "loss_terms",
+    "saturation_time",
     "soft_alignment",
     "soft_clearance",
     "target_loss",
@@ -63,6 +65,7 @@ class LossWeights:
         target: weight of the squared target error (1/mm^2).
         clearance: weight of the clearance hinge (1/mm).
         effort: weight of the mean ``(omega / omega_max)^2``.
+        saturation: weight of the smooth fraction of time at saturation.
         curvature: weight of the path-curvature penalty.
         margin: required clearance from every obstacle surface (mm).
         softness: softness length T of the soft-min and the hinge (mm).
@@ -76,6 +79,7 @@ class LossWeights:
     target: Any = 1.0
     clearance: Any = 10.0
     effort: Any = 1e-3
+    saturation: Any = 1e-3
     curvature: Any = 1.0
     margin: Any = 2.0
     softness: Any = 0.5
@@ -129,6 +133,13 @@ def effort(trajectory: Trajectory, omega_max: ArrayLike) -> jax.Array:
     return jnp.sum(weights * (trajectory.omega / omega_max) ** 2) / jnp.maximum(jnp.sum(weights), 1)
 
 
+def saturation_time(trajectory: Trajectory, omega_max: ArrayLike, sharpness: float = 0.05) -> jax.Array:
+    """Smooth fraction of the active rows at saturation: mean of ``sigmoid((|omega_raw| / omega_max - 1) / h)``."""
+    weights = _weights(trajectory)
+    excess = jnp.abs(trajectory.omega_raw) / omega_max - 1
+    return jnp.sum(weights * jax.nn.sigmoid(excess / sharpness)) / jnp.maximum(jnp.sum(weights), 1)
+
+
 def soft_alignment(trajectory: Trajectory, softness: ArrayLike = 0.02) -> jax.Array:
     """Smooth minimum over the active rows of ``C = e.t`` (``-T logsumexp(-C / T)``)."""
     alignment = jnp.where(trajectory.active, trajectory.alignment, 1e3)
@@ -160,7 +171,7 @@ def loss_terms(
 
     Returns:
         dict with ``tracking`` (mm^2), ``target`` (mm^2), ``clearance_penalty``
-        (mm), ``effort``, ``curvature``, ``alignment_penalty``, and the soft minima
+        (mm), ``effort``, ``saturation``, ``curvature``, ``alignment_penalty``, and the soft minima
         ``soft_clearance`` (mm) and ``soft_alignment``.
     """
     clearance = soft_clearance(trajectory, obstacles, weights.softness)
@@ -170,6 +181,7 @@ def loss_terms(
         "target": target_loss(trajectory, target),
         "clearance_penalty": clearance_penalty(clearance, weights.margin, weights.softness),
         "effort": effort(trajectory, omega_max),
+        "saturation": saturation_time(trajectory, omega_max),
         "curvature": curvature_penalty(path, weights.curvature_max),
         "alignment_penalty": clearance_penalty(alignment, weights.alignment_min, weights.alignment_softness),
         "soft_clearance": clearance,
@@ -184,6 +196,7 @@ def total_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:
         + weights.target * terms["target"]
         + weights.clearance * terms["clearance_penalty"]
         + weights.effort * terms["effort"]
+        + weights.saturation * terms["saturation"]
         + weights.curvature * terms["curvature"]
         + weights.alignment * terms["alignment_penalty"]
     )

@@ -176,11 +176,8 @@ class Path(abc.ABC):
         Returns:
             ``order + 1`` arrays of shape ``(3,)``.
         """
-        if order not in (0, 1, 2, 3):
-            raise ValueError(f"Path.derivatives: `order` must be 0, 1, 2 or 3, got {order}.")
-        u = jnp.asarray(u)
-        if not jnp.issubdtype(u.dtype, jnp.floating):
-            u = u.astype(jnp.result_type(float))
+        _check_order(order)
+        u = _as_parameter(u)
 
         def taylor(k: int, u):
             # Returns (P, ..., P^(k)); each level differentiates the one below.
@@ -219,6 +216,16 @@ class Path(abc.ABC):
         """``(num, 3)`` points at ``num`` equally spaced parameter values (for plots)."""
         u_min, u_max = self.domain
         return jax.vmap(self.point)(jnp.linspace(u_min, u_max, num))
+
+
+def _check_order(order: int) -> None:
+    if order not in (0, 1, 2, 3):
+        raise ValueError(f"Path.derivatives: `order` must be 0, 1, 2 or 3, got {order}.")
+
+
+def _as_parameter(u: ArrayLike) -> jax.Array:
+    u = jnp.asarray(u)
+    return u if jnp.issubdtype(u.dtype, jnp.floating) else u.astype(jnp.result_type(float))
 
 
 def _cross(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -318,6 +325,14 @@ class Line(Path):
     def point(self, u):
         return self.start + u * safe_normalize(self.direction)
 
+    def derivatives(self, u, order=3):
+        # Closed form (cheaper than nested autodiff in the hot loop); tested against it.
+        _check_order(order)
+        u = _as_parameter(u)
+        direction = safe_normalize(self.direction)
+        zero = jnp.zeros_like(direction)
+        return (self.start + u * direction, direction, zero, zero)[: order + 1]
+
 
 @pytree_dataclass
 class Arc(Path):
@@ -358,6 +373,20 @@ class Arc(Path):
         angle = u / self.radius
         # 1 - cos written as 2 sin^2 to avoid cancellation near the start.
         return self.start + self.radius * (jnp.sin(angle) * t0 + 2 * jnp.sin(0.5 * angle) ** 2 * n0)
+
+    def derivatives(self, u, order=3):
+        # Closed form (cheaper than nested autodiff in the hot loop); tested against it.
+        _check_order(order)
+        u = _as_parameter(u)
+        t0 = safe_normalize(self.tangent)
+        n0 = _orthonormal(t0, self.bend)
+        angle = u / self.radius
+        sin, cos = jnp.sin(angle), jnp.cos(angle)
+        point = self.start + self.radius * (sin * t0 + 2 * jnp.sin(0.5 * angle) ** 2 * n0)
+        d1 = cos * t0 + sin * n0
+        d2 = (cos * n0 - sin * t0) / self.radius
+        d3 = -d1 / self.radius**2
+        return (point, d1, d2, d3)[: order + 1]
 
 
 @pytree_dataclass
@@ -459,6 +488,26 @@ class Helix(Path):
         turning = (c / (w2 * w)) * jnp.sin(angle) * (c * t0 - tau * b0)
         inward = (2 * c / w2) * jnp.sin(0.5 * angle) ** 2 * n0
         return self.start + axial + turning + inward
+
+    def derivatives(self, u, order=3):
+        # Closed form (cheaper than nested autodiff in the hot loop); tested against it.
+        _check_order(order)
+        u = _as_parameter(u)
+        t0 = safe_normalize(self.tangent)
+        n0 = _orthonormal(t0, self.normal)
+        b0 = jnp.cross(t0, n0)
+        c, tau = self.curvature, self.torsion
+        w2 = c * c + tau * tau
+        w = jnp.sqrt(w2)
+        angle = w * u
+        sin, cos = jnp.sin(angle), jnp.cos(angle)
+        axis = (tau / w2) * (tau * t0 + c * b0)
+        turn = c * t0 - tau * b0
+        point = self.start + u * axis + (c / (w2 * w)) * sin * turn + (2 * c / w2) * jnp.sin(0.5 * angle) ** 2 * n0
+        d1 = axis + (c / w2) * cos * turn + (c / w) * sin * n0
+        d2 = c * (cos * n0 - (sin / w) * turn)
+        d3 = -c * (cos * turn + w * sin * n0)
+        return (point, d1, d2, d3)[: order + 1]
 
 
 @pytree_dataclass

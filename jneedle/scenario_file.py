@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ScenarioFileError", "TuningSetup", "load_scenario", "parse_scenario", "scenario_to_dict"]
+__all__ = ["ScenarioFileError", "TuningSetup", "load_scenario", "parse_scenario", "path_to_dict", "scenario_to_dict"]
 
 _PATH_FIELDS = {
     "line": ("start", "direction", "length"),
@@ -305,18 +305,25 @@ def _plain(value: Any) -> Any:
     return array.item() if array.ndim == 0 else array.tolist()
 
 
+def path_to_dict(path: Any) -> dict:
+    """A line, arc, helix or Bezier in the file schema's ``path`` form."""
+    from jneedle import paths
+
+    kinds = {paths.Line: "line", paths.Arc: "arc", paths.Helix: "helix", paths.Bezier: "bezier"}
+    kind = kinds.get(type(path))
+    if kind is None:
+        raise ValueError(f"path_to_dict: path type {type(path).__name__} has no file form "
+                         f"(one of {sorted(kinds.values())}).")
+    return {"type": kind, **{name: _plain(getattr(path, name)) for name in _PATH_FIELDS[kind]}}
+
+
 def scenario_to_dict(scenario: Any, uncertainty: Any = None, weights: Any = None) -> dict:
     """The scenario (and optionally the uncertainty and weights) in the file schema.
 
     The needle's start must be the path's first point (as :func:`parse_scenario` builds it).
     """
-    from jneedle import obstacles, paths
+    from jneedle import obstacles
 
-    kinds = {paths.Line: "line", paths.Arc: "arc", paths.Helix: "helix", paths.Bezier: "bezier"}
-    kind = kinds.get(type(scenario.path))
-    if kind is None:
-        raise ValueError(f"scenario_to_dict: path type {type(scenario.path).__name__} has no file form "
-                         f"(one of {sorted(kinds.values())}).")
     q0 = np.asarray(scenario.q0, dtype=float)
     data: dict[str, Any] = {
         "name": scenario.name,
@@ -324,7 +331,7 @@ def scenario_to_dict(scenario: Any, uncertainty: Any = None, weights: Any = None
                    "theta0": float(q0[4]), "phi0": float(q0[3]), "k1": _plain(scenario.k1),
                    "k2": _plain(scenario.k2), "v": _plain(scenario.v), "dt": _plain(scenario.dt),
                    "omega_max": _plain(scenario.omega_max)},
-        "path": {"type": kind, **{name: _plain(getattr(scenario.path, name)) for name in _PATH_FIELDS[kind]}},
+        "path": path_to_dict(scenario.path),
         "target": _plain(scenario.target),
         "target_depth": _plain(scenario.target_depth),
         "num_steps": int(scenario.num_steps),

@@ -161,6 +161,8 @@ class TuningProblem:
         checkpoint: ``jax.checkpoint`` the rollout's scan body (static).
         truncate_gradient: truncated backpropagation window in steps, 0 for
             exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
+        fixed_path: if not None, the path used whatever ``params["path"]``
+            holds (gains-only tuning on the scenario's own path, not a Bezier fit).
     """
 
     scenario: Scenario
@@ -173,6 +175,7 @@ class TuningProblem:
     batch: int = static_field(default=8)
     checkpoint: bool = static_field(default=True)
     truncate_gradient: int = static_field(default=0)
+    fixed_path: Any = None
 
 
 def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None = None,
@@ -184,7 +187,8 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
 
     The scenario's path becomes the starting Bezier (itself if it is one,
     else :func:`bezier_from_path` of ``degree``), the starting gains are the
-    scenario's ``k1``, ``k2``.
+    scenario's ``k1``, ``k2``. With ``tune="gains"`` the scenario's own path
+    is used as it is (``TuningProblem.fixed_path``).
 
     Args:
         scenario: the :class:`~jneedle.scenarios.Scenario` to tune.
@@ -220,7 +224,8 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
     problem = TuningProblem(scenario=scenario, head=points[:2], tail=points[-1:] if fix_end else points[:0],
                             uncertainty=Uncertainty() if uncertainty is None else uncertainty,
                             weights=LossWeights() if weights is None else weights, damping=damping, tune=tune,
-                            batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient)
+                            batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient,
+                            fixed_path=scenario.path if tune == "gains" else None)
     return problem, initial_params(Bezier(points), scenario.k1, scenario.k2, fix_end)
 
 
@@ -233,8 +238,13 @@ def initial_params(problem_path: Bezier, k1: float, k2: float, fix_end: bool = T
             "path": free}
 
 
-def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Bezier:
-    """The Bezier of the current parameters (fixed head and tail around the free points)."""
+def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Path:
+    """The Bezier of the current parameters (fixed head and tail around the free points).
+
+    ``problem.fixed_path`` instead, when it is set.
+    """
+    if problem.fixed_path is not None:
+        return problem.fixed_path
     return Bezier(jnp.concatenate([problem.head, params["path"], problem.tail], axis=0))
 
 
@@ -265,13 +275,24 @@ def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, 
 
 
 def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProblem):
-    """The batch-mean loss and its terms (smooth saturation), for ``jax.value_and_grad(..., has_aux=True)``."""
+    """The batch-mean loss and its terms (smooth saturation), for ``jax.value_and_grad(..., has_aux=True)``.
+
+    Every term is the mean over the batch, but the target term, which is the
+    mean over the members that reached the end (ok or reached_end status).
+    """
     scenario = problem.scenario
     path, trajectories = _rollouts(problem, params, key, problem.batch, "smooth", problem.checkpoint,
                                    problem.truncate_gradient)
     terms = jax.vmap(lambda t: loss_terms(path, t, target=scenario.target, obstacles=scenario.obstacles,
                                           omega_max=scenario.omega_max, weights=problem.weights))(trajectories)
     mean_terms = jax.tree.map(jnp.mean, terms)
+    # A member that stopped on a failure (singular alignment, left the tube)
+    # is frozen short of the target: its target error measures where it
+    # stopped, and its gradient, through the steps before the stop, says
+    # nothing about the target. The target term averages the members that
+    # got there; the alignment term is what steers the others away from failing.
+    succeeded = trajectories.succeeded.astype(terms["target"].dtype)
+    mean_terms["target"] = jnp.sum(succeeded * terms["target"]) / jnp.maximum(jnp.sum(succeeded), 1)
     loss = total_loss(mean_terms, problem.weights)
     aux = dict(mean_terms)
     aux["rmse"] = jnp.mean(jax.vmap(_metrics.rmse)(trajectories))

@@ -63,3 +63,15 @@ def test_open_loop_example_runs(tmp_path):
     result = _run(["examples/open_loop.py", "--out", str(tmp_path)], tmp_path)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "open_loop.png").exists()
+
+
+def test_json_is_strict_non_finite_becomes_null(tmp_path):
+    import json
+
+    from jneedle import io
+
+    filename = tmp_path / "r.json"
+    io.write_json_atomic(filename, {"clearance": float("inf"), "rows": [1.0, float("nan"), (2, -float("inf"))]})
+    text = filename.read_text()
+    assert "Infinity" not in text and "NaN" not in text
+    assert json.loads(text) == {"clearance": None, "rows": [1.0, None, [2, None]]}

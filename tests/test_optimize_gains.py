@@ -66,46 +66,78 @@ def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypat
     assert optimize_gains.choose_out(args, "case") == first + "-2"
 
 
-def _tune(tmp_path, out, *extra):
-    scenario = _short_scenario(tmp_path)
-    return optimize_gains.main(["--scenario", scenario, "--x64", "--steps", "6", "--batch", "2",
-                                "--eval-batch", "2", "--checkpoint-every", "2", "--no-plots",
-                                "--out", str(out), *extra])
+_TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--eval-batch", "2", "--checkpoint-every", "1", "--no-plots"]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    """An uninterrupted short run (in this process: later runs reuse its compiled code)."""
+    folder = tmp_path_factory.mktemp("reference")
+    scenario = _short_scenario(folder)
+    out = folder / "run"
+    assert optimize_gains.main(["--scenario", scenario, *_TUNE_FLAGS, "--out", str(out)]) == 0
+    return scenario, out, json.loads((out / "result.json").read_text())
+
+
+def _same_result(out, reference):
+    got = json.loads((out / "result.json").read_text())
+    for field in ("parameters", "loss_history", "held_out"):
+        assert got[field] == reference[field], field
+    assert len(got["loss_history"]) == 4
 
 
 @pytest.mark.slow
-def test_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
-    assert _tune(tmp_path, tmp_path / "straight") == 0
-    reference = json.loads((tmp_path / "straight" / "result.json").read_text())
-
-    # Ctrl-C after step 3: a checkpoint is saved and the message says how to resume.
+def test_interrupted_run_resumes_to_the_uninterrupted_result(reference_run, tmp_path, monkeypatch, capsys):
+    scenario, _, reference = reference_run
+    out = tmp_path / "broken"
+    # Ctrl-C after step 2: a checkpoint is saved and the message says how to resume.
     original = optimize_gains.progress_line
 
     def interrupt(state, *args):
-        if state.step == 3:
+        if state.step == 2:
             raise KeyboardInterrupt
         return original(state, *args)
 
     monkeypatch.setattr(optimize_gains, "progress_line", interrupt)
-    assert _tune(tmp_path, tmp_path / "broken") == 130
+    assert optimize_gains.main(["--scenario", scenario, *_TUNE_FLAGS, "--out", str(out)]) == 130
     message = capsys.readouterr().err
-    assert "interrupted after step 3" in message and "--resume" in message
+    assert "interrupted after step 2" in message and "--resume" in message
     monkeypatch.setattr(optimize_gains, "progress_line", original)
-    assert not (tmp_path / "broken" / "result.json").exists()
-
-    assert _tune(tmp_path, tmp_path / "broken", "--resume") == 0
-    resumed = json.loads((tmp_path / "broken" / "result.json").read_text())
-    assert resumed["parameters"] == reference["parameters"]
-    assert resumed["loss_history"] == reference["loss_history"]
-    assert resumed["held_out"] == reference["held_out"]
-    assert len(resumed["loss_history"]) == 6
+    assert not (out / "result.json").exists()
+    assert optimize_gains.main(["--scenario", scenario, *_TUNE_FLAGS, "--out", str(out), "--resume"]) == 0
+    _same_result(out, reference)
 
 
 @pytest.mark.slow
-def test_resume_refuses_another_configuration(tmp_path, capsys):
-    assert _tune(tmp_path, tmp_path / "run") == 0
+def test_tuning_killed_with_sigkill_resumes_to_the_same_result(reference_run, tmp_path, capsys):
+    import signal
+    import time
+
+    scenario, _, reference = reference_run
+    out = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, SCRIPT, "--scenario", scenario, *_TUNE_FLAGS, "--out", str(out)],
+                               stdout=subprocess.PIPE, text=True)
+    for line in process.stdout:
+        if line.startswith("step    2/4"):
+            break
+    time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not (out / "result.json").exists()
+    assert optimize_gains.main(["--scenario", scenario, *_TUNE_FLAGS, "--out", str(out), "--resume"]) == 0
+    assert "resuming from step" in capsys.readouterr().out
+    _same_result(out, reference)
+    assert not [name for name in os.listdir(out) if name.endswith(".tmp")]
+
+
+def test_resume_refuses_another_configuration(reference_run, tmp_path, capsys):
+    import shutil
+
+    scenario, out, _ = reference_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
     with pytest.raises(SystemExit) as exit_info:
-        _tune(tmp_path, tmp_path / "run", "--resume", "--seed", "1")
+        optimize_gains.main(["--scenario", scenario, *_TUNE_FLAGS, "--out", str(copy), "--resume", "--seed", "1"])
     assert exit_info.value.code == 2
     assert "another configuration" in capsys.readouterr().err
 
@@ -154,3 +186,42 @@ def test_smoke_run_of_the_default_scenario(tmp_path):
     for row in ("untuned_paper", "initial", "tuned", "tuned_exact_law"):
         assert np.isfinite(data["held_out"][row]["rmse"])
     assert data["scenario"]["name"] == "obstacle"
+
+
+_WRITER = r"""
+import sys, numpy as np, jax.numpy as jnp, optax
+from jneedle import checkpoints
+params = {"big": jnp.arange(2_000_000.0)}
+optimizer = optax.adam(0.1)
+step = 0
+while True:
+    step += 1
+    params = {"big": params["big"] + 1}
+    state = checkpoints.TuningState(step=step, params=params, opt_state=optimizer.init(params))
+    checkpoints.save_checkpoint(sys.argv[1], state, "kill-test")
+    print(step, flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_mid_write_leaves_a_loadable_checkpoint(tmp_path):
+    """A writer killed at random moments (16 MB checkpoints, mostly mid-write) never leaves a broken file."""
+    import signal
+    import time
+
+    import jax.numpy as jnp
+    import optax
+
+    filename = tmp_path / "checkpoint.npz"
+    template = {"big": jnp.zeros(2_000_000, jnp.float32)}  # the writer runs in float32
+    optimizer = optax.adam(0.1)
+    rng = np.random.default_rng(0)
+    for trial in range(4):
+        process = subprocess.Popen([sys.executable, "-c", _WRITER, str(filename)], stdout=subprocess.PIPE, text=True)
+        assert process.stdout.readline()  # at least one checkpoint is complete
+        time.sleep(rng.uniform(0.0, 0.3))
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        state = checkpoints.load_checkpoint(filename, template, optimizer.init(template), "kill-test")
+        assert state.step >= 1
+        np.testing.assert_array_equal(np.asarray(state.params["big"])[:3], np.arange(3.0) + state.step)

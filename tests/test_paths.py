@@ -277,3 +277,29 @@ def test_bad_input_raises_clear_error(make, message):
     with pytest.raises(ValueError) as info:
         make()
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: paths.Line(start=[1.0, -2.0, 0.5], direction=[0.3, 1.0, -0.2], length=40.0),
+    lambda: paths.Arc(start=[0.0, 1.0, 0.0], tangent=[1.0, 0.2, 0.0], bend=[0.0, 0.3, 1.0], radius=60.0, length=90.0),
+    lambda: paths.Helix(start=[0.0, 0.0, 1.0], tangent=[1.0, 0.1, 0.0], normal=[0.0, 0.0, 1.0], curvature=0.02,
+                        torsion=-0.05, length=120.0),
+])
+def test_closed_form_derivatives_match_nested_autodiff(make):
+    """Line, Arc and Helix override `derivatives` with closed forms; the base class's nested jvp is the reference."""
+    path = make()
+    for u in (0.0, 7.3, 33.0):
+        closed = path.derivatives(u, 3)
+        reference = paths.Path.derivatives(path, u, 3)
+        for order, (a, b) in enumerate(zip(closed, reference)):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15 * 10**order)
+        for order in range(3):
+            assert len(path.derivatives(u, order)) == order + 1
+    # Gradients with respect to the path's leaves agree too.
+    def total(p, method):
+        return sum(jnp.sum(jnp.sin(d)) for d in method(p, 11.0, 3))
+
+    closed_grad = jax.grad(lambda p: total(p, type(p).derivatives))(path)
+    reference_grad = jax.grad(lambda p: total(p, paths.Path.derivatives))(path)
+    for a, b in zip(jax.tree.leaves(closed_grad), jax.tree.leaves(reference_grad)):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-14)

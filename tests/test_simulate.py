@@ -849,6 +849,24 @@ def test_truncated_gradient_is_the_gradient_of_the_last_window():
         final(gains, q0, 10, q0[4], -1)
 
 
+def test_save_every_keeps_the_same_states_at_the_saved_steps():
+    line = _x_line()
+    q0 = jnp.array([0.0, 0.4, -0.3, 0.2, 0.05])
+    controller = _controller()
+    full = simulate(line, q0, controller, kappa=KAPPA, num_steps=95)
+    for save_every in (1, 10, 95, 200):
+        sparse = simulate(line, q0, controller, kappa=KAPPA, num_steps=95, save_every=save_every)
+        saved = np.arange(0, 95 + save_every, save_every)
+        assert sparse.state.shape[0] == len(saved)
+        inside = saved[saved <= 95]
+        for field in ("state", "time", "omega", "distance", "u", "s", "active"):
+            np.testing.assert_array_equal(getattr(sparse, field)[: len(inside)], getattr(full, field)[inside])
+        np.testing.assert_array_equal(sparse.final_state, full.final_state)
+        assert int(sparse.status) == int(full.status)
+    with pytest.raises(ValueError, match="save_every"):
+        simulate(line, q0, controller, kappa=KAPPA, num_steps=5, save_every=0)
+
+
 # ----------------------------------------------------------------------------- 12. validation
 
 

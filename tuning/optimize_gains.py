@@ -102,7 +102,7 @@ def progress_line(state, metrics, steps, elapsed, per_step) -> str:
     eta = f"{(steps - state.step) * per_step:.0f} s" if per_step else "?"
     return (f"step {state.step:4d}/{steps} loss {metrics['loss']:.4g} | tracking {metrics['tracking']:.3g} "
             f"target {metrics['target']:.3g} clearance {metrics['clearance_penalty']:.3g} "
-            f"effort {metrics['effort']:.3g} curvature {metrics['curvature']:.2g} "
+            f"effort {metrics['effort']:.3g} saturated {metrics['saturation']:.2f} curvature {metrics['curvature']:.2g} "
             f"alignment {metrics['alignment_penalty']:.3g} | |grad| {metrics['grad_norm']:.2e} | "
             f"min clearance {metrics['clearance']:.2f} mm rmse {metrics['rmse']:.4f} mm "
             f"target err {metrics['target_error']:.4f} mm | k1 {metrics['k1']:.4g} k2 {metrics['k2']:.4g} | "
@@ -148,6 +148,9 @@ def main(argv=None) -> int:
     optimizer = tuning.make_optimizer(args.tune, lr_gains=args.lr, lr_path=args.lr_path, clip=args.clip)
     state = checkpoints.TuningState(step=0, params=params0, opt_state=optimizer.init(params0))
     if args.resume:
+        for name in os.listdir(out):  # temporary files of writes cut short by a kill
+            if name.startswith(".") and name.endswith(".tmp"):
+                os.unlink(os.path.join(out, name))
         try:
             state = checkpoints.load_checkpoint(checkpoint_file, state.params, state.opt_state, fingerprint)
         except checkpoints.CheckpointError as error:
@@ -206,9 +209,10 @@ def main(argv=None) -> int:
         "held_out": {
             "samples": args.eval_batch,
             "untuned_paper": dict(untuned, controller="paper's exact law (no damping), scenario path and gains"),
-            "initial": dict(start_metrics, controller="the tuning's start: fitted Bezier, damped law"),
-            "tuned": dict(tuned_metrics, controller="tuned Bezier and gains, damped law"),
-            "tuned_exact_law": dict(exact, controller="tuned Bezier and gains, the paper's exact law"),
+            "initial": dict(start_metrics, controller="the tuning's start: its path and the scenario's gains, "
+                                                      "damped law"),
+            "tuned": dict(tuned_metrics, controller="tuned path and gains, damped law"),
+            "tuned_exact_law": dict(exact, controller="tuned path and gains, the paper's exact law"),
             "change_vs_untuned_paper": {name: tuned_metrics[name] - untuned[name] for name in numeric},
             "change_vs_initial": {name: tuned_metrics[name] - start_metrics[name] for name in numeric},
         },
@@ -235,11 +239,10 @@ def main(argv=None) -> int:
 
 def _describe(problem, params) -> dict:
     import numpy as np
-    from jneedle import tuning
+    from jneedle import scenario_file, tuning
 
-    path = tuning.path_from_params(problem, params)
     return {"k1": float(np.exp(params["gains"]["log_k1"])), "k2": float(np.exp(params["gains"]["log_k2"])),
-            "control_points": np.asarray(path.control_points, float).tolist()}
+            "path": scenario_file.path_to_dict(tuning.path_from_params(problem, params))}
 
 
 def _plots(out, scenario, problem, params0, state, start_trajectories, tuned_trajectories) -> None:
