@@ -368,11 +368,7 @@ class Arc(Path):
         return jnp.zeros_like(self.length), self.length
 
     def point(self, u):
-        t0 = safe_normalize(self.tangent)
-        n0 = _orthonormal(t0, self.bend)
-        angle = u / self.radius
-        # 1 - cos written as 2 sin^2 to avoid cancellation near the start.
-        return self.start + self.radius * (jnp.sin(angle) * t0 + 2 * jnp.sin(0.5 * angle) ** 2 * n0)
+        return self.derivatives(u, 0)[0]
 
     def derivatives(self, u, order=3):
         # Closed form (cheaper than nested autodiff in the hot loop); tested against it.
@@ -382,6 +378,7 @@ class Arc(Path):
         n0 = _orthonormal(t0, self.bend)
         angle = u / self.radius
         sin, cos = jnp.sin(angle), jnp.cos(angle)
+        # 1 - cos written as 2 sin^2 to avoid cancellation near the start.
         point = self.start + self.radius * (sin * t0 + 2 * jnp.sin(0.5 * angle) ** 2 * n0)
         d1 = cos * t0 + sin * n0
         d2 = (cos * n0 - sin * t0) / self.radius
@@ -477,17 +474,7 @@ class Helix(Path):
         return jnp.zeros_like(self.length), self.length
 
     def point(self, u):
-        t0 = safe_normalize(self.tangent)
-        n0 = _orthonormal(t0, self.normal)
-        b0 = jnp.cross(t0, n0)
-        c, tau = self.curvature, self.torsion
-        w2 = c * c + tau * tau
-        w = jnp.sqrt(w2)
-        angle = w * u
-        axial = (tau / w2) * u * (tau * t0 + c * b0)
-        turning = (c / (w2 * w)) * jnp.sin(angle) * (c * t0 - tau * b0)
-        inward = (2 * c / w2) * jnp.sin(0.5 * angle) ** 2 * n0
-        return self.start + axial + turning + inward
+        return self.derivatives(u, 0)[0]
 
     def derivatives(self, u, order=3):
         # Closed form (cheaper than nested autodiff in the hot loop); tested against it.
