@@ -52,8 +52,8 @@ def main() -> None:
     parser.add_argument("--numpy-max", type=int, default=16384, help="largest N timed for the NumPy baseline")
     parser.add_argument("--numpy-steps", type=int, default=2000,
                         help="NumPy baseline horizon (time per step is constant; extrapolated to --steps)")
-    parser.add_argument("--ivp-trajectories", type=int, default=2)
-    parser.add_argument("--ivp-seconds", type=float, default=5.0, help="simulated seconds per solve_ivp call")
+    parser.add_argument("--ivp-trajectories", type=int, default=1)
+    parser.add_argument("--ivp-seconds", type=float, default=1.0, help="simulated seconds per solve_ivp call")
     parser.add_argument("--json", help="also write the figures to this file")
     args = parser.parse_args()
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -94,16 +94,26 @@ def main() -> None:
                                        kappa=float(scenario.kappa), v=float(scenario.v), dt=float(scenario.dt),
                                        num_steps=steps, target_depth=float(scenario.target_depth))
 
-    # (a) reproduces jneedle, float64, before any timing.
+    # (a) reproduces jneedle, float64, before any timing. At the paper's gains
+    # the saturated loop is chaotic: round-off differences of 1e-17 mm grow
+    # past 1e-8 mm after ~500 steps, in any two implementations. The check
+    # therefore runs at soft gains, where the loop is not saturated, over the
+    # whole horizon (the code path is the same: only k1, k2 differ).
+    check_args = dict(controller_args, k1=0.04, k2=0.4)
     check_q0 = starts(8, jnp.float64)
-    controller = jneedle.FLController(**controller_args, lie_derivatives="closed_form")
+    controller = jneedle.FLController(**check_args, lie_derivatives="closed_form")
     full = jneedle.simulate_batch(helix, check_q0, controller, kappa=float(scenario.kappa), num_steps=args.steps,
                                   v=float(scenario.v), dt=float(scenario.dt),
                                   target_depth=float(scenario.target_depth))
     ours = np.asarray(full.state[:, :, :3]).transpose(1, 0, 2)
-    theirs = run_numpy(check_q0, args.steps)
+    theirs = baselines.numpy_rollout(reference_geometry, np.asarray(check_q0), **check_args,
+                                     kappa=float(scenario.kappa), v=float(scenario.v), dt=float(scenario.dt),
+                                     num_steps=args.steps, target_depth=float(scenario.target_depth))
     deviation = float(np.max(np.abs(ours - theirs)))
-    print(f"NumPy baseline vs jneedle (float64, 8 trajectories x {args.steps} steps): max |dp| = {deviation:.2e} mm")
+    print(f"NumPy baseline vs jneedle (float64, gains (0.04, 0.4), 8 trajectories x {args.steps} steps): "
+          f"max |dp| = {deviation:.2e} mm")
+    if not deviation < 1e-8:
+        raise SystemExit("the NumPy baseline does not reproduce jneedle; not timing it")
 
     results = {"machine": _machine(), "steps": args.steps, "numpy_check_mm": deviation, "rows": []}
     print(json.dumps(results["machine"]))

@@ -21,7 +21,7 @@ The library never enables float64 by itself: call
 
 from jneedle import (checkpoints, closed_loop, control, frenet, io, metrics, model, numerics, objectives, obstacles,
                      paths, rotations, scenario_file, scenarios, tuning)
-from jneedle.closed_loop import Status, Trajectory, simulate, simulate_batch
+from jneedle.closed_loop import Status, Trajectory, shard_batch, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.frenet import PathErrors, PathFrame, frame, path_errors, project
 from jneedle.metrics import TrackingMetrics, tracking_metrics
@@ -77,6 +77,7 @@ __all__ = [
     "rotation_matrix",
     "rotations",
     "saturate",
+    "shard_batch",
     "scenario_file",
     "scenarios",
     "simulate",

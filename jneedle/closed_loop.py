@@ -35,6 +35,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 from jneedle import _validate
@@ -44,7 +45,7 @@ from jneedle.frenet import _check_path, frame_from_geometry, project
 from jneedle.model import step
 from jneedle.paths import Path
 
-__all__ = ["Status", "Trajectory", "simulate", "simulate_batch"]
+__all__ = ["Status", "Trajectory", "shard_batch", "simulate", "simulate_batch"]
 
 
 
@@ -234,14 +235,56 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
 _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate", "save_every"))
 
 
-@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate", "save_every"))
+@functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate", "save_every",
+                                             "chunk_size"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, *,
-                   in_axes, num_steps, checkpoint, truncate=0, save_every=1):
-    def single(q0, controller, kappa, v, dt, target_depth, theta0_hat, noise):
+                   in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None):
+    arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
+    flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
+    axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
+    batched = [leaf for leaf, ax in zip(flat, axes) if ax == 0]
+
+    def single(batched_leaves):
+        leaves = iter(batched_leaves)
+        merged = [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)]
+        q0, controller, kappa, v, dt, target_depth, theta0_hat, noise = jax.tree.unflatten(treedef, merged)
         return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
                         num_steps=num_steps, checkpoint=checkpoint, truncate=truncate, save_every=save_every)
 
-    return jax.vmap(single, in_axes=in_axes)(q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
+    if chunk_size is None:
+        return jax.vmap(single)(batched)
+    # A loop over chunks of `chunk_size` vmapped trajectories: the working
+    # memory of one chunk, whatever the batch.
+    return jax.lax.map(single, batched, batch_size=chunk_size)
+
+
+def _place(x: Any, sharding) -> Any:
+    """``x`` laid out with ``sharding``: a transfer for arrays, a constraint under ``jit``."""
+    if isinstance(x, jax.core.Tracer):
+        return jax.lax.with_sharding_constraint(x, sharding)
+    return jax.device_put(x, sharding)
+
+
+def shard_batch(tree: Any, devices: Any, batch: int) -> tuple[Any, Any]:
+    """Pads the leading (batch) axis of every array leaf to a multiple of ``len(devices)`` and shards it.
+
+    One ``Mesh`` with a single ``"batch"`` axis over ``devices``; each leaf is
+    split along its first axis (``NamedSharding(mesh, P("batch"))``), padded by
+    repeating its last row. Returns ``(sharded tree, mesh)``.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(devices)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    padded = -(-batch // len(devices)) * len(devices)
+
+    def pad_and_place(x):
+        x = jnp.asarray(x)
+        if padded > batch:
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], padded - batch, axis=0)])
+        return _place(x, NamedSharding(mesh, PartitionSpec("batch")))
+
+    return jax.tree.map(pad_and_place, tree), mesh
 
 
 def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
@@ -391,6 +434,8 @@ def simulate_batch(
     checkpoint: bool = False,
     truncate_gradient: int = 0,
     save_every: int = 1,
+    devices: Any = None,
+    chunk_size: int | None = None,
 ) -> Trajectory:
     """:func:`simulate` for a batch of needles, by one ``jax.vmap``.
 
@@ -399,6 +444,20 @@ def simulate_batch(
     ``position_noise`` ``(B, N + 1, 3)``, ...); unbatched ones are shared. The
     path is shared (vmap :func:`simulate` yourself to batch paths). Compiled
     once per ``num_steps``, static choices and pattern of batched arguments.
+
+    Extra arguments:
+        devices: a sequence of devices (``jax.devices()``) to split the batch
+            over: one ``jax.sharding.Mesh`` with a ``"batch"`` axis, the batched
+            arguments sharded along it (padded to a multiple of the device
+            count), the rest replicated; XLA partitions the rollout, and the
+            numbers are those of the unsharded run. Several CPU devices:
+            ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before
+            importing jax; several hosts: ``jax.distributed.initialize()`` first,
+            then ``devices=jax.devices()`` (all hosts' devices).
+        chunk_size: run the batch as a loop over chunks of this many vmapped
+            trajectories (``jax.lax.map(..., batch_size=chunk_size)``): working
+            memory of one chunk whatever the batch size; with ``save_every`` this
+            bounds the memory of millions of trajectories.
 
     Returns:
         :class:`Trajectory` whose arrays have a leading axis B.
@@ -433,7 +492,22 @@ def simulate_batch(
                axis("position_noise", position_noise, 2))
     path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
-    return _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
-                          in_axes=in_axes, num_steps=num_steps, checkpoint=bool(checkpoint),
-                          truncate=_check_truncate(truncate_gradient, "simulate_batch"),
-                          save_every=_check_save_every(save_every, "simulate_batch"))
+    if chunk_size is not None and not _validate.is_count(chunk_size, 1):
+        raise ValueError(f"simulate_batch: `chunk_size` must be an int >= 1 or None, got {chunk_size!r}.")
+    arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
+    sharded = devices is not None and len(list(devices)) > 1
+    if sharded:
+        # Only the batched leaves are split over the devices; the rest is replicated.
+        flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
+        axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
+        batched = [leaf for leaf, ax in zip(flat, axes) if ax == 0]
+        batched, _ = shard_batch(batched, devices, batch)
+        leaves = iter(batched)
+        arguments = jax.tree.unflatten(treedef, [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)])
+    trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
+                                  checkpoint=bool(checkpoint),
+                                  truncate=_check_truncate(truncate_gradient, "simulate_batch"),
+                                  save_every=_check_save_every(save_every, "simulate_batch"), chunk_size=chunk_size)
+    if sharded:
+        trajectories = jax.tree.map(lambda x: x[:batch], trajectories)
+    return trajectories

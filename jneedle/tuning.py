@@ -163,6 +163,8 @@ class TuningProblem:
             exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
         fixed_path: if not None, the path used whatever ``params["path"]``
             holds (gains-only tuning on the scenario's own path, not a Bezier fit).
+        devices: a tuple of devices to shard the batch over (static), see
+            :func:`~jneedle.closed_loop.simulate_batch`; None: one device.
     """
 
     scenario: Scenario
@@ -176,6 +178,7 @@ class TuningProblem:
     checkpoint: bool = static_field(default=True)
     truncate_gradient: int = static_field(default=0)
     fixed_path: Any = None
+    devices: tuple | None = static_field(default=None)
 
 
 def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None = None,
@@ -270,7 +273,7 @@ def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, 
     path = path_from_params(problem, params)
     controller = controller_from_params(problem, params, saturation=saturation)
     trajectories = _simulate(problem.scenario, path, controller, conditions, checkpoint=checkpoint,
-                             truncate_gradient=truncate_gradient)
+                             truncate_gradient=truncate_gradient, devices=problem.devices)
     return path, trajectories
 
 

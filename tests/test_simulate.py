@@ -867,6 +867,18 @@ def test_save_every_keeps_the_same_states_at_the_saved_steps():
         simulate(line, q0, controller, kappa=KAPPA, num_steps=5, save_every=0)
 
 
+def test_chunked_batch_equals_the_vmapped_one():
+    line = _x_line()
+    q0 = jnp.tile(jnp.array([0.0, 0.4, -0.3, 0.2, 0.05]), (7, 1)).at[:, 1].add(jnp.linspace(0, 0.2, 7))
+    kappa = jnp.linspace(0.0019, 0.0021, 7)
+    whole = simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=120)
+    chunked = simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=120, chunk_size=3)  # 3 + 3 + 1
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
+        np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="chunk_size"):
+        simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=5, chunk_size=0)
+
+
 # ----------------------------------------------------------------------------- 12. validation
 
 

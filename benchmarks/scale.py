@@ -1,0 +1,82 @@
+"""Past one device and past memory: throughput with 1 and 2 host devices, and a million trajectories in chunks.
+
+* ``devices``: N = 16384 helix trajectories (1,000 steps by default) with the
+  batch sharded over 1 and over 2 forced host CPU devices
+  (``XLA_FLAGS=--xla_force_host_platform_device_count=2``), each in a fresh
+  process; prints both throughputs and the ratio.
+* ``huge``: N = 1,000,000 trajectories of 1,000 steps with ``chunk_size`` and
+  ``save_every = num_steps`` (start and end rows only); prints the run time
+  and the peak resident memory of the process.
+
+Run: ``python benchmarks/scale.py devices|huge [--n N] [--steps S] [--chunk C]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+
+def _run(n: int, steps: int, devices: int, chunk: int | None) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    import jneedle
+    from jneedle import scenarios
+
+    scenario = scenarios.helix()
+    controller = jneedle.FLController(k1=float(scenario.k1), k2=float(scenario.k2),
+                                      kappa_hat=float(scenario.kappa_hat), lie_derivatives="closed_form")
+    q0 = jnp.tile(jnp.asarray(scenario.q0), (n, 1))
+    q0 = q0.at[:, 1].add(jnp.linspace(-0.1, 0.1, n, dtype=q0.dtype))
+
+    def once():
+        return jax.block_until_ready(jneedle.simulate_batch(
+            scenario.path, q0, controller, kappa=float(scenario.kappa), num_steps=steps,
+            target_depth=float(scenario.target_depth), save_every=steps,
+            devices=jax.devices()[:devices] if devices > 1 else None, chunk_size=chunk))
+
+    start = time.perf_counter()
+    result = once()
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    result = once()
+    run = time.perf_counter() - start
+    return {"n": n, "steps": steps, "devices": devices, "chunk_size": chunk, "first_call_s": first, "run_s": run,
+            "trajectory_steps_per_s": n * steps / run, "succeeded": float(jnp.mean(result.succeeded)),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("what", choices=("devices", "huge", "single"))
+    parser.add_argument("--n", type=int)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--chunk", type=int)
+    parser.add_argument("--devices", type=int, default=1)
+    args = parser.parse_args()
+    if args.what == "single":
+        print(json.dumps(_run(args.n, args.steps, args.devices, args.chunk)))
+        return
+    if args.what == "devices":
+        rows = []
+        for count in (1, 2):
+            env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}")
+            command = [sys.executable, __file__, "single", "--n", str(args.n or 16384), "--steps", str(args.steps),
+                       "--devices", str(count)]
+            done = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
+            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(json.dumps(rows[-1]), flush=True)
+        print(f"2 devices / 1 device throughput: {rows[1]['trajectory_steps_per_s'] / rows[0]['trajectory_steps_per_s']:.2f}")
+        return
+    row = _run(args.n or 1_000_000, args.steps, 1, args.chunk or 16384)
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
