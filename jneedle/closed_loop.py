@@ -239,15 +239,11 @@ _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "tr
                                              "chunk_size"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, *,
                    in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None):
-    arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
-    flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
-    axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
-    batched = [leaf for leaf, ax in zip(flat, axes) if ax == 0]
+    batched, merge = _split_batched((q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise),
+                                    in_axes)
 
     def single(batched_leaves):
-        leaves = iter(batched_leaves)
-        merged = [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)]
-        q0, controller, kappa, v, dt, target_depth, theta0_hat, noise = jax.tree.unflatten(treedef, merged)
+        q0, controller, kappa, v, dt, target_depth, theta0_hat, noise = merge(batched_leaves)
         return _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, noise,
                         num_steps=num_steps, checkpoint=checkpoint, truncate=truncate, save_every=save_every)
 
@@ -256,6 +252,18 @@ def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat,
     # A loop over chunks of `chunk_size` vmapped trajectories: the working
     # memory of one chunk, whatever the batch.
     return jax.lax.map(single, batched, batch_size=chunk_size)
+
+
+def _split_batched(arguments: Any, in_axes: Any) -> tuple[list, Any]:
+    """The leaves of ``arguments`` with ``in_axes`` 0, and ``merge(leaves)`` that puts them back."""
+    flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
+    axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
+
+    def merge(batched_leaves):
+        leaves = iter(batched_leaves)
+        return jax.tree.unflatten(treedef, [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)])
+
+    return [leaf for leaf, ax in zip(flat, axes) if ax == 0], merge
 
 
 def _place(x: Any, sharding) -> Any:
@@ -498,12 +506,8 @@ def simulate_batch(
     sharded = devices is not None and len(list(devices)) > 1
     if sharded:
         # Only the batched leaves are split over the devices; the rest is replicated.
-        flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
-        axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
-        batched = [leaf for leaf, ax in zip(flat, axes) if ax == 0]
-        batched, _ = shard_batch(batched, devices, batch)
-        leaves = iter(batched)
-        arguments = jax.tree.unflatten(treedef, [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)])
+        batched, merge = _split_batched(arguments, in_axes)
+        arguments = merge(shard_batch(batched, devices, batch)[0])
     trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
                                   checkpoint=bool(checkpoint),
                                   truncate=_check_truncate(truncate_gradient, "simulate_batch"),
