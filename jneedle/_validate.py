@@ -26,7 +26,8 @@ def is_array_like(x: Any) -> bool:
     return isinstance(x, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, list, tuple))
 
 
-def _short(value: Any) -> str:
+def short(value: Any) -> str:
+    """A value as an error message shows it (scalars, small arrays, else the shape)."""
     array = np.asarray(value)
     if array.ndim == 0:
         return repr(array.item())
@@ -42,7 +43,7 @@ def check_positive(name: str, x: Any, owner: str, unit: str = "") -> None:
     array = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(array) & (array > 0)):
         unit = f" ({unit})" if unit else ""
-        raise ValueError(f"{owner}: `{name}` must be finite and > 0{unit}, got {_short(array)}.")
+        raise ValueError(f"{owner}: `{name}` must be finite and > 0{unit}, got {short(array)}.")
 
 
 def check_finite(name: str, x: Any, owner: str) -> None:
@@ -51,7 +52,7 @@ def check_finite(name: str, x: Any, owner: str) -> None:
         return
     array = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(array)):
-        raise ValueError(f"{owner}: `{name}` must be finite, got {_short(array)}.")
+        raise ValueError(f"{owner}: `{name}` must be finite, got {short(array)}.")
 
 
 def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
@@ -60,7 +61,7 @@ def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
         return
     array = np.asarray(x, dtype=float)
     if np.any(np.linalg.norm(array, axis=-1) == 0):
-        raise ValueError(f"{owner}: `{name}` must be a nonzero vector, got {_short(array)}.")
+        raise ValueError(f"{owner}: `{name}` must be a nonzero vector, got {short(array)}.")
 
 
 def is_count(x: Any, minimum: int) -> bool:

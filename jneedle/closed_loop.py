@@ -43,6 +43,7 @@ from jneedle._pytree import pytree_dataclass
 from jneedle.control import MIN_ALIGNMENT, MIN_TUBE, FLController, fl_omega
 from jneedle.frenet import _check_path, frame_from_geometry, project
 from jneedle.model import step
+from jneedle.numerics import cast_floating
 from jneedle.paths import Path
 
 __all__ = ["Status", "Trajectory", "shard_batch", "simulate", "simulate_batch"]
@@ -307,6 +308,61 @@ def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
 
 
+#: A start more than this far (mm) behind the plane normal to the path at its
+#: start is refused: the controller would see an error it cannot steer out of.
+START_BEHIND_TOLERANCE = 1.0
+
+
+@jax.jit
+def _start_offsets(path: Path, q0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``B = 1 - d.K`` and ``d.t`` at the closest points of ``(B, 5)`` starts."""
+
+    def one(q):
+        geometry = path.geometry(project(path, q[:3]))
+        d = q[:3] - geometry.point
+        return 1 - jnp.dot(d, geometry.curvature_vector), jnp.dot(d, geometry.tangent)
+
+    return jax.vmap(one)(q0)
+
+
+def _check_start(path: Path, q0: jax.Array, theta0_hat: Any, owner: str) -> None:
+    """Refuses starts the law cannot work from (concrete inputs only).
+
+    ``sin(theta) = 0`` makes a11 vanish (rotation cannot steer); a tip outside
+    the tube ``|dn| < 1/c`` has no valid path transform; a tip far behind the
+    path's start has a closest point clamped at the start.
+    """
+    for name, theta in (("q0[..., 4] (theta0)", q0[..., 4]), ("theta0_hat", theta0_hat)):
+        if _validate.is_concrete(theta):
+            sine = np.abs(np.sin(np.asarray(theta, dtype=float)))
+            if np.any(sine < 1e-12):
+                raise ValueError(
+                    f"{owner}: `{name}` = {_validate.short(theta)} has sin(theta) = 0, where the FL law is singular "
+                    f"(a11 = L_g2 z3 is proportional to sin(theta): rotation cannot steer); "
+                    f"use a small positive value such as 0.05 rad.")
+    if not (_validate.is_concrete(q0) and all(_validate.is_concrete(leaf) for leaf in jax.tree.leaves(path))):
+        return
+    starts = q0.reshape(-1, 5)
+    # Padded to a power of two so that the check compiles once per few batch sizes.
+    padded = 1 << (starts.shape[0] - 1).bit_length()
+    starts = jnp.concatenate([starts, jnp.repeat(starts[-1:], padded - starts.shape[0], axis=0)])
+    tube, along = (np.asarray(x)[: q0.reshape(-1, 5).shape[0]] for x in _start_offsets(path, starts))
+    where = (lambda i: f" (row {i})") if q0.ndim == 2 else (lambda i: "")
+    outside = np.nonzero(tube <= MIN_TUBE)[0]
+    if outside.size:
+        i = int(outside[0])
+        raise ValueError(
+            f"{owner}: the tip `q0`{where(i)} starts outside the valid tube of the path transform "
+            f"(B = 1 - d.K = {tube[i]:.3g} <= {MIN_TUBE:g}: its normal offset is at least the local radius of "
+            f"curvature 1/c); start it closer to the path.")
+    behind = np.nonzero(along < -START_BEHIND_TOLERANCE)[0]
+    if behind.size:
+        i = int(behind[0])
+        raise ValueError(
+            f"{owner}: the tip `q0`{where(i)} starts {-along[i]:.3g} mm behind the path's start (allowed: up to "
+            f"{START_BEHIND_TOLERANCE:g} mm); start it at or after the path's entry point.")
+
+
 def _check_truncate(truncate_gradient, owner) -> int:
     if not _validate.is_count(truncate_gradient, 0):
         raise ValueError(f"{owner}: `truncate_gradient` must be an int >= 0 (0: exact gradients), "
@@ -318,22 +374,6 @@ def _check_save_every(save_every, owner) -> int:
     if not _validate.is_count(save_every, 1):
         raise ValueError(f"{owner}: `save_every` must be an int >= 1, got {save_every!r}.")
     return int(save_every)
-
-
-def _as_dtype(tree: Any, dtype) -> Any:
-    """Floating leaves (Python floats included) as arrays of ``dtype``.
-
-    One precision for the whole rollout, and one jit cache entry whether a
-    value came as a Python float or an array.
-    """
-
-    def cast(leaf):
-        python_number = isinstance(leaf, (int, float)) and not isinstance(leaf, bool)
-        if python_number or (hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.floating)):
-            return jnp.asarray(leaf, dtype)
-        return leaf
-
-    return jax.tree.map(cast, tree)
 
 
 def _prepare(q0, owner, batched):
@@ -419,8 +459,9 @@ def simulate(
                 f"got {position_noise.shape}."
             )
     theta0_hat = q0[4] if theta0_hat is None else theta0_hat
-    path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
+    path, controller, kappa, v, dt, target_depth, theta0_hat = cast_floating(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
+    _check_start(path, q0, theta0_hat, "simulate")
     return _rollout_jit(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
                         num_steps=num_steps, checkpoint=bool(checkpoint),
                         truncate=_check_truncate(truncate_gradient, "simulate"),
@@ -498,8 +539,9 @@ def simulate_batch(
     in_axes = (0, controller_axes, axis("kappa", kappa, 0), axis("v", v, 0), axis("dt", dt, 0),
                axis("target_depth", target_depth, 0), axis("theta0_hat", theta0_hat, 0),
                axis("position_noise", position_noise, 2))
-    path, controller, kappa, v, dt, target_depth, theta0_hat = _as_dtype(
+    path, controller, kappa, v, dt, target_depth, theta0_hat = cast_floating(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
+    _check_start(path, q0, theta0_hat, "simulate_batch")
     if chunk_size is not None and not _validate.is_count(chunk_size, 1):
         raise ValueError(f"simulate_batch: `chunk_size` must be an int >= 1 or None, got {chunk_size!r}.")
     arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)

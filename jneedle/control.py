@@ -21,9 +21,7 @@ fields ``g2 = (0, 0, 0, 1, 0)`` (rotation) and ``g1 = (e, 0, kappa_hat)``
 (insertion, with the controller's curvature estimate): ``a11 = L_g2 z3``,
 ``a12 = v L_g1 z3``. Two implementations, tested to agree:
 
-* ``"autodiff"`` (default): ``jax.jvp`` of ``z3(q)`` through the closest-point
-  projection. Needs no hand algebra; works on any smooth path.
-* ``"closed_form"``: the frame-free formulas of EQUATIONS.md, with
+* ``"closed_form"`` (default): the frame-free formulas of EQUATIONS.md, with
   ``e_th = de/dtheta``, ``e_ph = de/dphi``, ``S2 = |e x t|^2`` and
   ``K_s = dK/ds``:
 
@@ -31,7 +29,12 @@ fields ``g2 = (0, 0, 0, 1, 0)`` (rotation) and ``g1 = (e, 0, kappa_hat)``
       a12 = v / C^2 [((S2 - d.K)/B + kappa_hat d.e_th) B C
                      - A C (e.K + (d.K_s) C / B) - A B (kappa_hat e_th.t + (e.K) C / B)]
 
-  (not the paper's printed eq. 15, which has errors).
+  (not the paper's printed eq. 15, which has errors). Cheaper in the hot loop
+  and faster to compile (2 s instead of 3.6 s for a rollout, 7 s instead of
+  11 s for its gradient).
+* ``"autodiff"``: ``jax.jvp`` of ``z3(q)`` through the closest-point
+  projection. Needs no hand algebra: the independent reference the closed
+  form is tested against (agreement to round-off, tests/test_control.py).
 
 **Singularities.** ``a11`` is proportional to ``|d|`` and to ``sin(theta)``:
 it vanishes on the path and at ``theta = 0``. The quotient is never formed
@@ -67,7 +70,7 @@ from jneedle import _validate
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.frenet import project
 from jneedle.model import _check_state, rotation_matrix
-from jneedle.numerics import safe_div, safe_norm
+from jneedle.numerics import cast_floating, safe_div, safe_norm
 from jneedle.paths import Path, PathGeometry
 
 __all__ = [
@@ -116,7 +119,7 @@ class FLController:
             the damped law hardly rotates, so tracking errors below ~``epsilon / sin(theta)``
             are left uncorrected.
         saturation: ``"hard"``, ``"smooth"`` or ``"none"`` (static).
-        lie_derivatives: ``"autodiff"`` or ``"closed_form"`` (static).
+        lie_derivatives: ``"closed_form"`` (default) or ``"autodiff"`` (static).
         newton_steps: projection Newton steps per control period, warm-started (static).
     """
 
@@ -129,7 +132,7 @@ class FLController:
     drill_omega_max: Any = 1.0
     damping: Any = 0.0
     saturation: str = static_field(default="hard")
-    lie_derivatives: str = static_field(default="autodiff")
+    lie_derivatives: str = static_field(default="closed_form")
     newton_steps: int = static_field(default=3)
 
     def check(self) -> "FLController":
@@ -259,7 +262,7 @@ def chained_form(
     *,
     kappa_hat: ArrayLike,
     v: ArrayLike,
-    lie_derivatives: str = "autodiff",
+    lie_derivatives: str = "closed_form",
 ) -> ChainedForm:
     """Chained coordinates ``z1, z2, z3``, ``u1`` and ``a11, a12`` at a state.
 
@@ -278,6 +281,7 @@ def chained_form(
     if lie_derivatives not in LIE_DERIVATIVES:
         raise ValueError(f"chained_form: `lie_derivatives` must be one of {LIE_DERIVATIVES}, got {lie_derivatives!r}.")
     u = jnp.asarray(u, q.dtype)
+    path, kappa_hat, v = cast_floating((path, kappa_hat, v), q.dtype)  # the state sets the precision
     geometry = path.geometry(u)
     terms = _frame_free_terms(geometry, q)
     d, rotation, a, b, c, tube, alignment = terms
@@ -364,6 +368,8 @@ def fl_omega(
     Returns:
         :class:`FLCommand` with the saturated ``omega``, the raw quotient and the chained form.
     """
+    q_hat = _check_state(q_hat, "fl_omega")
+    controller = cast_floating(controller, q_hat.dtype)  # the state sets the precision
     chained = chained_form(path, q_hat, u, kappa_hat=controller.kappa_hat, v=v,
                            lie_derivatives=controller.lie_derivatives)
     u2 = -chained.u1 * controller.k1 * chained.z2 - jnp.abs(chained.u1) * controller.k2 * chained.z3

@@ -43,7 +43,7 @@ from jax.typing import ArrayLike
 from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.model import _check_state, rotation_matrix
-from jneedle.numerics import safe_atan2, safe_div, safe_norm, safe_normalize
+from jneedle.numerics import cast_floating, safe_atan2, safe_div, safe_norm, safe_normalize
 from jneedle.paths import Path, PathGeometry
 
 __all__ = ["PathErrors", "PathFrame", "frame", "frame_from_geometry", "path_errors", "project"]
@@ -214,8 +214,8 @@ def project(
         >>> float(frenet.project(line, jnp.array([30., 2., 1.])))
         30.0
     """
-    path = _check_path(path, "project")
     p = _check_point(p, "project")
+    path = cast_floating(_check_path(path, "project"), p.dtype)  # the point sets the precision
     if not _validate.is_count(newton_steps, 1):
         raise ValueError(f"project: `newton_steps` must be an int >= 1, got {newton_steps!r}.")
     if u_guess is None:
@@ -242,6 +242,9 @@ def frame(path: Path, u: ArrayLike) -> PathFrame:
         :class:`PathFrame`; orthonormal, finite, with finite gradients, on
         straight paths too.
     """
+    u = jnp.asarray(u)
+    if jnp.issubdtype(u.dtype, jnp.floating):
+        path = cast_floating(path, u.dtype)  # the parameter sets the precision
     return frame_from_geometry(_check_path(path, "frame").geometry(u))
 
 
@@ -286,6 +289,7 @@ def path_errors(
         :class:`PathErrors`, differentiable in ``path`` and ``q``.
     """
     q = _check_state(q, "path_errors")
+    path = cast_floating(path, q.dtype)  # the state sets the precision
     p = q[:3]
     u = project(path, p, u_guess, newton_steps=newton_steps, num_samples=num_samples)
     f = frame(path, u)

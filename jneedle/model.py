@@ -62,7 +62,9 @@ def _check_state(q: ArrayLike, owner: str, name: str = "q") -> jnp.ndarray:
             f"{owner}: `{name}` must have shape (5,) = (x, y, z, phi, theta), got shape {jnp.shape(q)}; "
             "for a batch of needles use jax.vmap."
         )
-    return jnp.asarray(q)
+    q = jnp.asarray(q)
+    # An integer state (a literal like [0, 0, 0, 0, 1]) counts as the default float.
+    return q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(jnp.result_type(float))
 
 
 def _check_scalars(owner: str, **values: ArrayLike) -> None:
@@ -176,9 +178,7 @@ def rollout_open_loop(
     Raises:
         ValueError: if the shapes do not match, or a concrete ``dt`` is not > 0.
     """
-    q0 = _check_state(q0, "rollout_open_loop")
-    if not jnp.issubdtype(q0.dtype, jnp.floating):
-        raise ValueError(f"rollout_open_loop: `q0` must be floating point, got dtype {q0.dtype}.")
+    q0 = _check_state(q0, "rollout_open_loop")  # an integer state becomes the default float
     # Everything in the scan carries q0's precision, so float32 stays float32.
     dtype = q0.dtype
     omegas = jnp.asarray(omegas, dtype)

@@ -11,10 +11,13 @@ This is the only module that should need these guards; everything else calls it.
 
 from __future__ import annotations
 
+from typing import Any
+
+import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-__all__ = ["safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
+__all__ = ["cast_floating", "safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
 
 
 
@@ -99,3 +102,24 @@ def sinc(x: ArrayLike) -> jnp.ndarray:
     series = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
     x_large = jnp.where(small, 1, x)
     return jnp.where(small, series, jnp.sin(x_large) / x_large)
+
+
+def cast_floating(tree: Any, dtype) -> Any:
+    """Floating leaves of ``tree`` (Python floats included) as arrays of ``dtype``; other leaves unchanged.
+
+    The library's precision rule: the state (or point) sets the dtype, and
+    paths, controllers and scalars follow it, so that a float32 state gives a
+    float32 result whatever the other inputs are (and one jit cache entry
+    whether a value came as a Python float or an array).
+    """
+
+    if not jnp.issubdtype(dtype, jnp.floating):
+        return tree
+
+    def cast(leaf):
+        python_number = isinstance(leaf, (int, float)) and not isinstance(leaf, bool)
+        if python_number or (hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.floating)):
+            return jnp.asarray(leaf, dtype)
+        return leaf
+
+    return jax.tree.map(cast, tree)

@@ -524,6 +524,21 @@ class Bezier(Path):
                 "Bezier: `control_points[1]` must differ from `control_points[0]` "
                 f"(together they fix the entry tangent), got {points[..., 0, :].tolist()} for both."
             )
+        if points.ndim == 2:
+            # |P'(u)| on a grid, in NumPy (cheap, before any tracing): repeated
+            # control points can make the speed vanish, where the tangent and
+            # the curvature are undefined. P' is the degree n - 1 Bezier of
+            # n (P[i + 1] - P[i]), evaluated here in the Bernstein basis.
+            n = len(points) - 1
+            u = np.linspace(0.0, 1.0, 129)[:, None]
+            bernstein = np.stack([math.comb(n - 1, i) * u[:, 0] ** i * (1 - u[:, 0]) ** (n - 1 - i)
+                                  for i in range(n)], axis=1)
+            speed = np.linalg.norm(bernstein @ (n * np.diff(points, axis=0)), axis=1)
+            if np.min(speed) <= 1e-9 * max(np.max(speed), 1e-300):
+                where = float(u[np.argmin(speed), 0])
+                raise ValueError(
+                    f"Bezier: `control_points` give zero speed |P'(u)| = 0 near u = {where:.3g} (repeated or "
+                    "folded-back control points): the tangent and the curvature are undefined there.")
 
     @property
     def length(self) -> jax.Array:
@@ -541,8 +556,34 @@ class Bezier(Path):
         return zero, zero + 1
 
     def point(self, u):
-        points = self.control_points
-        # de Casteljau: n rounds of linear interpolation between neighbours.
-        for _ in range(self.degree):
+        return self.derivatives(u, 0)[0]
+
+    def derivatives(self, u, order=3):
+        r"""``(P, ..., P^(order))`` at ``u`` in closed form, from one de Casteljau pass.
+
+        After ``n - k`` rounds of de Casteljau at ``u`` the ``k + 1`` points
+        left, ``b_0 ... b_k``, give ``P^(k)(u) = n! / (n - k)! \Delta^k b_0``
+        (forward differences); ``P^(k) = 0`` for ``k > n``.
+        """
+        _check_order(order)
+        u = _as_parameter(u)
+        points, n = self.control_points, self.degree
+        stages = {}  # k -> the k + 1 points left after n - k rounds
+        while True:
+            k = points.shape[-2] - 1
+            if k <= order:
+                stages[k] = points
+            if k == 0:
+                break
+            # One round of linear interpolation between neighbours.
             points = points[:-1] + u * (points[1:] - points[:-1])
-        return points[0]
+        result = []
+        for k in range(order + 1):
+            if k > n:
+                result.append(jnp.zeros_like(stages[0][0]))
+                continue
+            differences = stages[k]
+            for _ in range(k):
+                differences = differences[1:] - differences[:-1]
+            result.append(math.perm(n, k) * differences[0])
+        return tuple(result)

@@ -230,22 +230,6 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> TuningSetup:
     obstacles = _parse_obstacles(reader, data["obstacles"])
 
     entry = np.asarray(path.point(path.domain[0]), dtype=float)
-    if target_depth <= entry[0]:
-        reader.fail("target_depth", f"must be beyond the entry depth x = {entry[0]:g} mm, got {target_depth:g}")
-    for index, obstacle in enumerate(obstacles):
-        for what, point in (("entry point", entry), ("target", target)):
-            distance = float(obstacle.signed_distance(point))
-            if distance <= 0:
-                reader.fail(f"obstacles[{index}]", f"contains the {what} {np.round(point, 6).tolist()} "
-                                                   f"(signed distance {distance:.6g} mm)")
-    try:
-        required = scenarios.required_steps(values["theta0"], target_depth - entry[0], values["kappa"],
-                                            values["v"], values["dt"])
-    except ValueError:
-        reader.fail("target_depth", f"{target_depth:g} mm is beyond what the needle reaches from theta0 = "
-                                    f"{values['theta0']:g} rad (sin(theta) - kappa x is constant and "
-                                    f"sin(theta) <= 1)")
-    num_steps = reader.count(data["num_steps"], "num_steps") if "num_steps" in data else required
     q0 = np.concatenate([entry, [values["phi0"], values["theta0"]]])
     name = data.get("name", os.path.splitext(os.path.basename(source))[0])
     if not isinstance(name, str):
@@ -253,7 +237,17 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> TuningSetup:
     scenario = scenarios.Scenario(
         name=name, path=path, q0=q0, kappa=values["kappa"], kappa_hat=values["kappa_hat"], v=values["v"],
         dt=values["dt"], omega_max=values["omega_max"], k1=values["k1"], k2=values["k2"], target=target,
-        target_depth=target_depth, obstacles=obstacles, num_steps=num_steps)
+        target_depth=target_depth, obstacles=obstacles)
+    try:
+        # The checks across fields (entry, target, obstacles, reachable depth)
+        # are the Scenario's own; here they name the file too.
+        scenario.check()
+    except scenarios.ScenarioError as error:
+        reader.fail(error.field, error.reason)
+    num_steps = (reader.count(data["num_steps"], "num_steps") if "num_steps" in data else
+                 scenarios.required_steps(values["theta0"], target_depth - entry[0], values["kappa"], values["v"],
+                                          values["dt"]))
+    scenario = dataclasses.replace(scenario, num_steps=num_steps)
 
     uncertainty_fields = [f.name for f in dataclasses.fields(tuning.Uncertainty)]
     spec = reader.mapping(data.get("uncertainty", {}), "uncertainty", (), tuple(uncertainty_fields))

@@ -33,20 +33,23 @@ over a small ensemble of starts perturbed by ~1e-10 (:func:`perturbed_starts`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import warnings
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jneedle import _validate
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.control import FLController
 from jneedle.obstacles import Sphere
 from jneedle.paths import Arc, Helix, Line, Path
 from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 
-__all__ = ["PAPER_TABLE_I", "Scenario", "helix", "obstacle", "paper_scenarios", "perturbed_starts",
+__all__ = ["PAPER_TABLE_I", "Scenario", "ScenarioError", "TurningLimit", "helix", "turning_limit", "obstacle", "paper_scenarios", "perturbed_starts",
            "required_steps", "straight_line"]
 
 #: Paper's Table I (mm): max |e_y|, max |e_z|, RMSE.
@@ -109,6 +112,66 @@ class Scenario:
     obstacles: tuple = ()
     num_steps: int = static_field(default=1)
 
+    def check(self) -> "Scenario":
+        """Checks the values and how they fit together; returns ``self``.
+
+        Besides each field's range: ``sin(theta0) != 0``, the target depth is
+        beyond the entry and reachable (``sin(theta) - kappa x`` is constant and
+        ``sin(theta) <= 1``), no obstacle contains the entry point or the target.
+        A path that turns beyond what the needle can follow (:func:`turning_limit`)
+        gets a ``UserWarning`` saying where: it may be what a tuner is asked to fix.
+        Only concrete values are checked (nothing under ``jit``).
+
+        Raises:
+            ScenarioError: a ``ValueError`` naming the field, the value and what is allowed.
+        """
+        leaves = jax.tree.leaves(self)
+        if not all(_validate.is_concrete(leaf) for leaf in leaves):
+            return self
+        owner = f"Scenario {self.name!r}"
+        try:
+            self.path.check()
+        except ValueError as error:
+            raise ScenarioError("path", str(error)) from None
+        q0 = np.asarray(self.q0, dtype=float)
+        if q0.shape != (5,) or not np.all(np.isfinite(q0)):
+            raise ScenarioError("q0", f"must be 5 finite numbers (x, y, z mm; phi, theta rad), got {q0.tolist()}")
+        if abs(math.sin(q0[4])) < 1e-12:
+            raise ScenarioError("q0[4]", f"theta0 = {q0[4]:g} has sin(theta0) = 0, where the FL law is singular; "
+                                          "use a small positive value such as 0.05 rad")
+        for name in ("kappa", "kappa_hat", "v", "dt", "omega_max", "k1", "k2"):
+            try:
+                _validate.check_positive(name, getattr(self, name), owner)
+            except ValueError:
+                raise ScenarioError(name, f"must be finite and > 0, got {_validate.short(getattr(self, name))}") \
+                    from None
+        target = np.asarray(self.target, dtype=float)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            raise ScenarioError("target", f"must be 3 finite numbers (mm), got {target.tolist()}")
+        target_depth = float(self.target_depth)
+        entry = np.asarray(self.path.point(self.path.domain[0]), dtype=float)
+        if not target_depth > entry[0]:
+            raise ScenarioError("target_depth", f"must be beyond the entry depth x = {entry[0]:g} mm, "
+                                                f"got {target_depth:g}")
+        for index, obstacle in enumerate(self.obstacles):
+            try:
+                obstacle.check()
+            except ValueError as error:
+                raise ScenarioError(f"obstacles[{index}]", str(error)) from None
+            for what, point in (("entry point", entry), ("target", target)):
+                distance = float(obstacle.signed_distance(point))
+                if distance <= 0:
+                    raise ScenarioError(f"obstacles[{index}]", f"contains the {what} {np.round(point, 6).tolist()} "
+                                                               f"(signed distance {distance:.6g} mm)")
+        if math.isfinite(target_depth) and abs(math.sin(q0[4])) + float(self.kappa) * (target_depth - q0[0]) >= 1:
+            raise ScenarioError("target_depth", f"{target_depth:g} mm is beyond what the needle reaches from "
+                                                f"theta0 = {q0[4]:g} rad (sin(theta) - kappa x is constant and "
+                                                f"sin(theta) <= 1)")
+        limit = turning_limit(self.path, q0, float(self.kappa))
+        if limit is not None:
+            warnings.warn(f"{owner}: {limit.message()}", UserWarning, stacklevel=2)
+        return self
+
     def controller(self, **overrides: Any) -> FLController:
         """The scenario's :class:`~jneedle.control.FLController`; keywords override fields."""
         fields = dict(k1=self.k1, k2=self.k2, kappa_hat=self.kappa_hat, omega_max=self.omega_max)
@@ -116,12 +179,85 @@ class Scenario:
         return FLController(**fields)
 
     def run(self, controller: FLController | None = None, q0: Any = None, **kwargs: Any) -> Trajectory:
-        """Simulates the scenario (a batch if ``q0`` is ``(B, 5)``)."""
+        """Simulates the scenario (a batch if ``q0`` is ``(B, 5)``), after :meth:`check`."""
+        self.check()
         controller = self.controller() if controller is None else controller
         q0 = self.q0 if q0 is None else jnp.asarray(q0)
         run = simulate_batch if jnp.ndim(q0) == 2 else simulate
         return run(self.path, q0, controller, kappa=self.kappa, num_steps=self.num_steps, v=self.v, dt=self.dt,
                    target_depth=self.target_depth, **kwargs)
+
+
+class ScenarioError(ValueError):
+    """An invalid :class:`Scenario`; ``field`` names the field, ``reason`` says why."""
+
+    def __init__(self, field: str, reason: str):
+        self.field, self.reason = field, reason
+        super().__init__(f"Scenario: `{field}`: {reason}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TurningLimit:
+    """Where a path turns beyond what the needle can follow (see :func:`turning_limit`).
+
+    Attributes:
+        u: path parameter of the first such point.
+        depth: its depth x (mm).
+        path_angle: angle between the path tangent and the x axis there (rad).
+        needle_angle: the needle's angle to the x axis at that depth (rad).
+    """
+
+    u: float
+    depth: float
+    path_angle: float
+    needle_angle: float
+
+    def message(self) -> str:
+        return (f"the path cannot be followed from depth x = {self.depth:.4g} mm (u = {self.u:.4g}): its tangent "
+                f"makes {self.path_angle:.4g} rad with the x axis, more than the needle's {self.needle_angle:.4g} "
+                f"rad there (sin(theta) - kappa x is constant along every trajectory, EQUATIONS.md sec. 1; "
+                f"rotation only spins the heading about the x axis), so the tracking error will grow there")
+
+
+@jax.jit
+def _tangent_samples(path: Path, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+    geometry = jax.vmap(path.geometry)(u)
+    return geometry.point[:, 0], geometry.tangent[:, 0]
+
+
+def turning_limit(path: Path, q0: Any, kappa: float, num_samples: int = 513,
+                  tolerance: float = 1e-6) -> TurningLimit | None:
+    """The first point where ``path`` turns beyond the reduced model's reach, or None.
+
+    Along every trajectory ``sin(theta) - kappa x`` is constant (EQUATIONS.md):
+    at depth ``x`` the needle's angle to the x axis is ``theta(x) = asin(sin
+    theta0 + kappa (x - x0))``, whatever the rotation does. A needle can follow
+    a smaller angle on average, by spinning, but never a larger one. The path is
+    sampled at ``num_samples`` parameters.
+
+    Args:
+        path: the desired :class:`~jneedle.paths.Path`.
+        q0: ``(5,)`` start (x0 = ``q0[0]``, theta0 = ``q0[4]``).
+        kappa: the plant's curvature (1/mm).
+        num_samples: parameters sampled (static).
+        tolerance: angle margin (rad) before a point counts.
+
+    Returns:
+        :class:`TurningLimit` of the first violating sample, or None.
+    """
+    q0 = np.asarray(q0, dtype=float)
+    u_min, u_max = (float(x) for x in path.domain)
+    u = np.linspace(u_min, u_max, num_samples)
+    depth, cosine = (np.asarray(x, dtype=float) for x in _tangent_samples(path, jnp.asarray(u)))
+    path_angle = np.arccos(np.clip(cosine, -1.0, 1.0))
+    sine = np.clip(abs(math.sin(q0[4])) + kappa * (depth - q0[0]), -1.0, 1.0)
+    needle_angle = np.arcsin(sine)
+    bad = np.nonzero(path_angle > needle_angle + tolerance)[0]
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    return TurningLimit(u=float(u[i]), depth=float(depth[i]), path_angle=float(path_angle[i]),
+                        needle_angle=float(needle_angle[i]))
 
 
 def required_steps(theta0: float, depth: float, kappa: float = KAPPA, v: float = SPEED, dt: float = PERIOD,

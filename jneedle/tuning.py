@@ -30,6 +30,7 @@ closed-form a11/a12 (faster to compile and to differentiate twice);
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable
 
@@ -211,6 +212,7 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
     Raises:
         ValueError: an invalid choice, before anything is traced.
     """
+    scenario.check()
     if tune not in TUNE_CHOICES:
         raise ValueError(f"problem_from_scenario: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
     if not (isinstance(batch, int) and batch >= 1):
@@ -308,8 +310,14 @@ def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProb
     return loss, aux
 
 
+@functools.lru_cache(maxsize=None)
 def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip: float = 10.0):
-    """``chain(clip_by_global_norm, partition(adam(lr_gains) | zero, adam(lr_path) | zero))``."""
+    """``chain(clip_by_global_norm, partition(adam(lr_gains) | zero, adam(lr_path) | zero))``.
+
+    The same arguments give the same (cached) object, so that the update
+    jitted for it is compiled once per process (a resumed run, a test that
+    tunes twice).
+    """
     if tune not in TUNE_CHOICES:
         raise ValueError(f"make_optimizer: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
     gains = optax.adam(lr_gains) if tune in ("gains", "both") else optax.set_to_zero()
@@ -318,18 +326,23 @@ def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip
     return optax.chain(optax.clip_by_global_norm(clip), optax.partition({"gains": gains, "path": path}, labels))
 
 
+@functools.partial(jax.jit, static_argnames="optimizer")
+def _update(params, opt_state, key, problem, optimizer):
+    (loss, aux), grads = jax.value_and_grad(loss_and_metrics, has_aux=True)(params, key, problem)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    aux = dict(aux, loss=loss, grad_norm=optax.tree.norm(grads))
+    return params, opt_state, aux
+
+
 def make_update(problem: TuningProblem, optimizer: optax.GradientTransformation) -> Callable:
-    """The jitted pure ``update(params, opt_state, key) -> (params, opt_state, metrics)``."""
+    """The jitted pure ``update(params, opt_state, key) -> (params, opt_state, metrics)``.
 
-    @jax.jit
-    def update(params, opt_state, key):
-        (loss, aux), grads = jax.value_and_grad(loss_and_metrics, has_aux=True)(params, key, problem)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        aux = dict(aux, loss=loss, grad_norm=optax.tree.norm(grads))
-        return params, opt_state, aux
-
-    return update
+    One module-level ``jit`` with the problem as a pytree argument: problems
+    that differ only in array values (another scenario of the same shapes)
+    and repeated calls share one compilation.
+    """
+    return functools.partial(_update, problem=problem, optimizer=optimizer)
 
 
 def held_out_metrics(scenario: Scenario, path: Path, controller: FLController, uncertainty: Uncertainty,

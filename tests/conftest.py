@@ -1,8 +1,14 @@
 """Test configuration: float64 everywhere, enabled before JAX computes anything."""
 
 import os
+import tempfile
 
-import jax
+# One compilation cache for the session, shared with the scripts the tests run
+# in subprocesses (they inherit the environment): a script that compiles what
+# an earlier test compiled loads it instead. Fresh per session, so CI starts cold.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="jneedle-jax-cache-"))
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

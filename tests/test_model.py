@@ -603,8 +603,9 @@ def test_rollout_bad_inputs_raise():
     for bad_dt in (0.0, -0.01, jnp.asarray(-1.0), float("nan"), float("inf")):
         with pytest.raises(ValueError, match="dt"):
             model.rollout_open_loop(q0, 1.0, jnp.zeros(3), 0.002, bad_dt)
-    with pytest.raises(ValueError, match="q0"):
-        model.rollout_open_loop(jnp.zeros(5, jnp.int32), 1.0, jnp.zeros(3), 0.002, 0.01)
+    # An integer state counts as the default float (the precision rule, README "Errors and limits").
+    states = model.rollout_open_loop(jnp.zeros(5, jnp.int32), 1.0, jnp.zeros(3), 0.002, 0.01)
+    assert states.dtype == jnp.result_type(float)
 
 
 def test_rollout_traced_dt_is_allowed():

@@ -418,7 +418,12 @@ def _assert_frozen_after(trajectory, last_active):
 def test_tip_at_the_centre_of_curvature_left_tube():
     arc = paths.Arc(start=[0.0, 0.0, 0.0], tangent=[1.0, 0.0, 0.0], bend=[0.0, 1.0, 0.0], radius=10.0,
                     length=10.0 * math.pi / 2)
-    trajectory = simulate(arc, jnp.array([0.0, 10.0, 0.0, 0.0, 0.3]), _controller(), kappa=KAPPA, num_steps=N_SHORT)
+    q0 = jnp.array([0.0, 10.0, 0.0, 0.0, 0.3])
+    # A concrete start is refused up front; under jit (a traced start, as in a
+    # tuning batch) the rollout reports it as a status.
+    with pytest.raises(ValueError, match="outside the valid tube"):
+        simulate(arc, q0, _controller(), kappa=KAPPA, num_steps=N_SHORT)
+    trajectory = jax.jit(lambda q: simulate(arc, q, _controller(), kappa=KAPPA, num_steps=N_SHORT))(q0)
     assert int(trajectory.status) == Status.left_tube
     assert not bool(trajectory.succeeded)
     _assert_frozen_after(trajectory, 0)
@@ -823,26 +828,28 @@ def test_truncated_gradient_is_the_gradient_of_the_last_window():
     q0 = jnp.array([0.0, 0.4, -0.3, 0.2, 0.05])
     num_steps, window = 260, 100
 
+    def controller(gains):
+        return FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA)
+
     def final(gains, start, steps, theta0_hat, truncate):
-        controller = FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA)
-        trajectory = simulate(line, start, controller, kappa=KAPPA, num_steps=steps, theta0_hat=theta0_hat,
+        trajectory = simulate(line, start, controller(gains), kappa=KAPPA, num_steps=steps, theta0_hat=theta0_hat,
                               truncate_gradient=truncate)
         return trajectory.final_state[:3]
 
     gains = jnp.array([0.05, 0.4])
-    truncated = jax.jacobian(lambda g: final(g, q0, num_steps, q0[4], window))(gains)
-    exact = jax.jacobian(lambda g: final(g, q0, num_steps, q0[4], 0))(gains)
+    # Forward mode (two gains): stop_gradient zeroes tangents too, and it compiles faster than reverse.
+    truncated = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], window))(gains)
+    exact = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], 0))(gains)
     # The reference: a new rollout from the state at step 200, with the controller's theta estimate there.
     cut = 2 * window
-    full = simulate(line, q0, FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA), kappa=KAPPA,
-                    num_steps=num_steps)
+    full = simulate(line, q0, controller(gains), kappa=KAPPA, num_steps=num_steps)
     start = full.state[cut]
     theta_hat = q0[4] + 1.1 * KAPPA * 1.0 * cut * 0.01
-    reference = jax.jacobian(lambda g: final(g, start, num_steps - cut, theta_hat, 0))(gains)
+    reference = jax.jacfwd(lambda g: final(g, start, num_steps - cut, theta_hat, 0))(gains)
     np.testing.assert_allclose(truncated, reference, rtol=1e-7, atol=1e-12)
     assert not np.allclose(truncated, exact, rtol=1e-3)
-    values = [final(gains, q0, num_steps, q0[4], w) for w in (0, window)]
-    np.testing.assert_array_equal(values[0], values[1])  # values are untouched
+    # Values are untouched.
+    np.testing.assert_array_equal(final(gains, q0, num_steps, q0[4], window), full.final_state[:3])
     with pytest.raises(ValueError, match="truncate_gradient"):
         final(gains, q0, 10, q0[4], -1)
 

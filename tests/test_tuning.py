@@ -106,18 +106,19 @@ def test_loss_gradient_matches_finite_differences_with_and_without_checkpoint():
     gradients = []
     for checkpoint in (True, False):
         problem, params = _small_problem(checkpoint=checkpoint)
-        loss = jax.jit(lambda p: tuning.loss_and_metrics(p, key, problem)[0])
-        grad = jax.jit(jax.grad(lambda p: tuning.loss_and_metrics(p, key, problem)[0]))(params)
-        gradients.append(grad)
-        flat, unravel = jax.flatten_util.ravel_pytree(params)
-        flat_grad = jax.flatten_util.ravel_pytree(grad)[0]
-        assert np.all(np.isfinite(flat_grad))
-        for index in (0, 1, 2, 5, len(flat) - 1):
-            h = 1e-5 * max(1.0, abs(float(flat[index])))
-            plus = loss(unravel(flat.at[index].add(h)))
-            minus = loss(unravel(flat.at[index].add(-h)))
-            fd = (float(plus) - float(minus)) / (2 * h)
-            np.testing.assert_allclose(float(flat_grad[index]), fd, rtol=1e-4, atol=1e-9)
+        gradients.append(jax.jit(jax.grad(lambda p: tuning.loss_and_metrics(p, key, problem)[0]))(params))
+    # The forward pass does not depend on `checkpoint`: one finite-difference
+    # check, and the two gradients must agree.
+    loss = jax.jit(lambda p: tuning.loss_and_metrics(p, key, problem)[0])
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    flat_grad = jax.flatten_util.ravel_pytree(gradients[0])[0]
+    assert np.all(np.isfinite(flat_grad))
+    for index in (0, 1, 2, 5, len(flat) - 1):
+        h = 1e-5 * max(1.0, abs(float(flat[index])))
+        plus = loss(unravel(flat.at[index].add(h)))
+        minus = loss(unravel(flat.at[index].add(-h)))
+        fd = (float(plus) - float(minus)) / (2 * h)
+        np.testing.assert_allclose(float(flat_grad[index]), fd, rtol=1e-4, atol=1e-9)
     for a, b in zip(jax.tree.leaves(gradients[0]), jax.tree.leaves(gradients[1])):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
 
