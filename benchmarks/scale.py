@@ -4,11 +4,13 @@
   batch sharded over 1 and over 2 forced host CPU devices
   (``XLA_FLAGS=--xla_force_host_platform_device_count=2``), each in a fresh
   process; prints both throughputs and the ratio.
-* ``huge``: N = 1,000,000 trajectories of 1,000 steps with ``chunk_size`` and
-  ``save_every = num_steps`` (start and end rows only); prints the run time
-  and the peak resident memory of the process.
+* ``huge``: N = 1,000,000 trajectories of 1,000 steps, chunked (``chunk_size``
+  "auto", or ``--chunk``) with ``save_every = num_steps`` (start and end rows
+  only); one call (compile included), its time and the peak resident memory
+  of the process.
+* ``single``: one configuration (``--n``, ``--chunk C|auto|none``, ``--devices``).
 
-Run: ``python benchmarks/scale.py devices|huge [--n N] [--steps S] [--chunk C]``
+Run: ``python benchmarks/scale.py devices|huge|single [--n N] [--steps S] [--chunk C]``
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import sys
 import time
 
 
-def _run(n: int, steps: int, devices: int, chunk: int | None) -> dict:
+def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeat: bool = True) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -44,9 +46,11 @@ def _run(n: int, steps: int, devices: int, chunk: int | None) -> dict:
     start = time.perf_counter()
     result = once()
     first = time.perf_counter() - start
-    start = time.perf_counter()
-    result = once()
-    run = time.perf_counter() - start
+    run = first
+    if repeat:
+        start = time.perf_counter()
+        result = once()
+        run = time.perf_counter() - start
     return {"n": n, "steps": steps, "devices": devices, "chunk_size": chunk, "first_call_s": first, "run_s": run,
             "trajectory_steps_per_s": n * steps / run, "succeeded": float(jnp.mean(result.succeeded)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -57,9 +61,10 @@ def main() -> None:
     parser.add_argument("what", choices=("devices", "huge", "single"))
     parser.add_argument("--n", type=int)
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--chunk", type=int)
+    parser.add_argument("--chunk", default="auto", help="chunk size, 'auto' (default) or 'none' (one vmap)")
     parser.add_argument("--devices", type=int, default=1)
     args = parser.parse_args()
+    args.chunk = None if args.chunk == "none" else args.chunk if args.chunk == "auto" else int(args.chunk)
     if args.what == "single":
         print(json.dumps(_run(args.n, args.steps, args.devices, args.chunk)))
         return
@@ -68,13 +73,13 @@ def main() -> None:
         for count in (1, 2):
             env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}")
             command = [sys.executable, __file__, "single", "--n", str(args.n or 16384), "--steps", str(args.steps),
-                       "--devices", str(count)]
+                       "--devices", str(count), "--chunk", str(args.chunk).lower()]
             done = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
             rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
             print(json.dumps(rows[-1]), flush=True)
         print(f"2 devices / 1 device throughput: {rows[1]['trajectory_steps_per_s'] / rows[0]['trajectory_steps_per_s']:.2f}")
         return
-    row = _run(args.n or 1_000_000, args.steps, 1, args.chunk or 16384)
+    row = _run(args.n or 1_000_000, args.steps, 1, args.chunk, repeat=False)
     print(json.dumps(row))
 
 

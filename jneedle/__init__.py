@@ -30,7 +30,7 @@ from jneedle.objectives import LossWeights
 from jneedle.obstacles import Cylinder, Sphere
 from jneedle.paths import Arc, Bezier, Helix, Line, Path, PathGeometry
 from jneedle.scenario_file import ScenarioFileError, load_scenario
-from jneedle.scenarios import Scenario, paper_scenarios
+from jneedle.scenarios import Scenario, ScenarioError, paper_scenarios, turning_limit
 
 __version__ = "0.1.0"
 
@@ -49,6 +49,7 @@ __all__ = [
     "PathFrame",
     "PathGeometry",
     "Scenario",
+    "ScenarioError",
     "ScenarioFileError",
     "Sphere",
     "Status",
@@ -85,5 +86,6 @@ __all__ = [
     "step",
     "tip_direction",
     "tracking_metrics",
+    "turning_limit",
     "tuning",
 ]

@@ -46,7 +46,8 @@ from jneedle.model import step
 from jneedle.numerics import cast_floating
 from jneedle.paths import Path
 
-__all__ = ["Status", "Trajectory", "shard_batch", "simulate", "simulate_batch"]
+__all__ = ["AUTO_CHUNK_SIZE", "START_BEHIND_TOLERANCE", "Status", "Trajectory", "shard_batch", "simulate",
+           "simulate_batch"]
 
 
 
@@ -308,6 +309,12 @@ def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
 
 
+#: Chunk size of ``simulate_batch(chunk_size="auto")`` on CPU. Measured on 2
+#: cores (helix, float32, 1,000 steps): a vmapped batch of 1024 runs at 2.4e6
+#: trajectory-steps/s, one of 2048 or 16384 at 1.2e6 (its working set leaves
+#: the 1 MB L2 cache); 16384 in chunks of 256-1024 at 2.0e6.
+AUTO_CHUNK_SIZE = 1024
+
 #: A start more than this far (mm) behind the plane normal to the path at its
 #: start is refused: the controller would see an error it cannot steer out of.
 START_BEHIND_TOLERANCE = 1.0
@@ -484,7 +491,7 @@ def simulate_batch(
     truncate_gradient: int = 0,
     save_every: int = 1,
     devices: Any = None,
-    chunk_size: int | None = None,
+    chunk_size: int | None | str = "auto",
 ) -> Trajectory:
     """:func:`simulate` for a batch of needles, by one ``jax.vmap``.
 
@@ -506,7 +513,11 @@ def simulate_batch(
         chunk_size: run the batch as a loop over chunks of this many vmapped
             trajectories (``jax.lax.map(..., batch_size=chunk_size)``): working
             memory of one chunk whatever the batch size; with ``save_every`` this
-            bounds the memory of millions of trajectories.
+            bounds the memory of millions of trajectories. ``"auto"`` (default):
+            chunks of :data:`AUTO_CHUNK_SIZE` for larger batches on CPU, unsharded
+            (there a vmapped batch much larger than that leaves the cache and runs
+            at half the rate), else one vmap; ``None``: always one vmap. Chunked
+            and vmapped runs give the same numbers.
 
     Returns:
         :class:`Trajectory` whose arrays have a leading axis B.
@@ -542,8 +553,13 @@ def simulate_batch(
     path, controller, kappa, v, dt, target_depth, theta0_hat = cast_floating(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     _check_start(path, q0, theta0_hat, "simulate_batch")
+    if chunk_size == "auto":
+        on_cpu = jax.default_backend() == "cpu" if devices is None else all(
+            device.platform == "cpu" for device in devices)
+        sharded_run = devices is not None and len(list(devices)) > 1
+        chunk_size = AUTO_CHUNK_SIZE if on_cpu and not sharded_run and batch > AUTO_CHUNK_SIZE else None
     if chunk_size is not None and not _validate.is_count(chunk_size, 1):
-        raise ValueError(f"simulate_batch: `chunk_size` must be an int >= 1 or None, got {chunk_size!r}.")
+        raise ValueError(f"simulate_batch: `chunk_size` must be an int >= 1, None or \"auto\", got {chunk_size!r}.")
     arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise)
     sharded = devices is not None and len(list(devices)) > 1
     if sharded:

@@ -48,6 +48,7 @@ from jneedle.control import FLController
 from jneedle.obstacles import Sphere
 from jneedle.paths import Arc, Helix, Line, Path
 from jneedle.closed_loop import Trajectory, simulate, simulate_batch
+from jneedle.frenet import project
 
 __all__ = ["PAPER_TABLE_I", "Scenario", "ScenarioError", "TurningLimit", "helix", "turning_limit", "obstacle", "paper_scenarios", "perturbed_starts",
            "required_steps", "straight_line"]
@@ -115,7 +116,8 @@ class Scenario:
     def check(self) -> "Scenario":
         """Checks the values and how they fit together; returns ``self``.
 
-        Besides each field's range: ``sin(theta0) != 0``, the target depth is
+        Besides each field's range: ``sin(theta0) != 0``, the path passes within
+        :data:`TARGET_TOLERANCE` of the target, the target depth is
         beyond the entry and reachable (``sin(theta) - kappa x`` is constant and
         ``sin(theta) <= 1``), no obstacle contains the entry point or the target.
         A path that turns beyond what the needle can follow (:func:`turning_limit`)
@@ -163,6 +165,12 @@ class Scenario:
                 if distance <= 0:
                     raise ScenarioError(f"obstacles[{index}]", f"contains the {what} {np.round(point, 6).tolist()} "
                                                                f"(signed distance {distance:.6g} mm)")
+        closest = np.asarray(self.path.point(project(self.path, jnp.asarray(target, jnp.asarray(self.q0).dtype))))
+        miss = float(np.linalg.norm(closest - target))
+        if miss > TARGET_TOLERANCE:
+            raise ScenarioError("target", f"{np.round(target, 6).tolist()} is {miss:.4g} mm from the path (closest "
+                                          f"point {np.round(closest, 3).tolist()}); the path must reach the target "
+                                          f"(within {TARGET_TOLERANCE:g} mm)")
         if math.isfinite(target_depth) and abs(math.sin(q0[4])) + float(self.kappa) * (target_depth - q0[0]) >= 1:
             raise ScenarioError("target_depth", f"{target_depth:g} mm is beyond what the needle reaches from "
                                                 f"theta0 = {q0[4]:g} rad (sin(theta) - kappa x is constant and "
@@ -186,6 +194,10 @@ class Scenario:
         run = simulate_batch if jnp.ndim(q0) == 2 else simulate
         return run(self.path, q0, controller, kappa=self.kappa, num_steps=self.num_steps, v=self.v, dt=self.dt,
                    target_depth=self.target_depth, **kwargs)
+
+
+#: A target farther than this (mm) from the path is refused by :meth:`Scenario.check`.
+TARGET_TOLERANCE = 1.0
 
 
 class ScenarioError(ValueError):

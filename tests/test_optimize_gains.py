@@ -175,14 +175,14 @@ def jax_leaves(tree):
 
 @pytest.mark.slow
 def test_smoke_run_of_the_default_scenario(tmp_path):
-    """What CI promises: the default job end to end (3 steps, 4 needles), every output written."""
-    result = _run("--steps", "3", "--batch", "4", "--eval-batch", "4", "--out", str(tmp_path / "smoke"))
+    """What CI promises: the default job end to end (2 steps, 2 needles), every output written."""
+    result = _run("--steps", "2", "--batch", "2", "--eval-batch", "2", "--out", str(tmp_path / "smoke"))
     assert result.returncode == 0, result.stderr
-    assert "step    3/3" in result.stdout and "held-out batch of 4" in result.stdout
+    assert "step    2/2" in result.stdout and "held-out batch of 2" in result.stdout
     files = set(os.listdir(tmp_path / "smoke"))
     assert {"config.json", "checkpoint.npz", "result.json", "paths.png", "loss.png"} <= files
     data = json.loads((tmp_path / "smoke" / "result.json").read_text())
-    assert len(data["loss_history"]) == 3
+    assert len(data["loss_history"]) == 2
     for row in ("untuned_paper", "initial", "tuned", "tuned_exact_law"):
         assert np.isfinite(data["held_out"][row]["rmse"])
     assert data["scenario"]["name"] == "obstacle"

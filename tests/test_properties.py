@@ -103,7 +103,8 @@ def _final_distance(path, q0, kappa, gains):
 _final_distance_grad = jax.jit(jax.grad(_final_distance, argnums=(0, 1, 3)))
 
 
-@pytest.mark.parametrize("kind", KINDS)
+# Lines are covered by the finite-difference gradient tests (test_tuning.py, test_simulate.py).
+@pytest.mark.parametrize("kind", ["arc", "helix", "bezier"])
 @settings(max_examples=4, deadline=None)
 @given(data=st.data())
 def test_random_setups_give_finite_gradients(kind, data):

@@ -118,6 +118,7 @@ def _mutations():
         ("obstacle contains the target", assign([139.0, 0.0, 0.0], "obstacles", 0, "center"),
          "`obstacles[0]`: contains the target"),
         ("unreachable depth", assign(900.0, "target_depth"), "`target_depth`: 900 mm is beyond"),
+        ("target off the path", assign([140, -5, 0], "target"), "`target`: [140.0, -5.0, 0.0] is 5 mm from the path"),
         ("steps not an integer", assign(10.5, "num_steps"), "`num_steps`: must be an integer"),
         ("uncertainty spread", assign({"kappa_spread": 1.5}, "uncertainty"), "`uncertainty.kappa_spread`"),
         ("negative weight", assign({"target": -1.0}, "weights"), "`weights.target`: must be >= 0"),

@@ -21,16 +21,18 @@ _PROGRAM = textwrap.dedent("""
     assert len(jax.devices()) == 4, jax.devices()
     scenario = scenarios.helix()
     controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, lie_derivatives="closed_form")
-    q0 = jnp.tile(scenario.q0, (10, 1)).at[:, 1].add(jnp.linspace(0.0, 0.1, 10))  # 10: padded to 12
-    common = dict(kappa=jnp.linspace(0.0019, 0.0021, 10), num_steps=300, target_depth=140.0)
+    # 12 members, 3 per device (the tuning batch of 6 below is padded to 8).
+    q0 = jnp.tile(scenario.q0, (12, 1)).at[:, 1].add(jnp.linspace(0.0, 0.1, 12))
+    common = dict(kappa=jnp.linspace(0.0019, 0.0021, 12), num_steps=300, target_depth=140.0)
     plain = jneedle.simulate_batch(scenario.path, q0, controller, **common)
     sharded = jneedle.simulate_batch(scenario.path, q0, controller, devices=jax.devices(), **common)
     for name in plain.__dataclass_fields__:
         a, b = np.asarray(getattr(plain, name)), np.asarray(getattr(sharded, name))
         assert a.shape == b.shape, name
         np.testing.assert_allclose(b.astype(float), a.astype(float), rtol=1e-12, atol=1e-12, err_msg=name)
-    layout = jneedle.simulate_batch(scenario.path, q0[:8], controller, devices=jax.devices(), kappa=0.002, num_steps=10)
-    assert len(layout.state.sharding.device_set) == 4  # really split over the devices
+    # Really split over the devices: each holds 3 of the 12 rows.
+    assert len(sharded.state.sharding.device_set) == 4
+    assert {shard.data.shape[0] for shard in sharded.state.addressable_shards} == {3}, sharded.state.sharding
 
     short = dataclasses.replace(scenario, num_steps=200)
     problem, params = tuning.problem_from_scenario(short, batch=6, truncate_gradient=0)

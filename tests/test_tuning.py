@@ -147,11 +147,12 @@ def test_a_few_dozen_steps_halve_the_loss():
     state = optimizer.init(params)
     key = jax.random.key(0)
     losses = []
-    for _ in range(30):
+    for _ in range(31):
         params, state, metrics = update(params, state, key)
         losses.append(float(metrics["loss"]))
-    last = float(tuning.loss_and_metrics(params, key, problem)[0])
-    assert last < 0.5 * losses[0]
+    # The loss an update reports is that of the parameters it starts from: the
+    # 31st reports the loss after 30 steps (no extra compilation).
+    assert losses[-1] < 0.5 * losses[0]
     assert np.all(np.isfinite(losses))
     np.testing.assert_array_equal(params["path"], start_path)  # the path group is frozen
 

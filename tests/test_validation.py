@@ -115,6 +115,8 @@ SCENARIO_CASES = [
     ("obstacle on the target", dict(obstacles=(obstacles.Sphere(jnp.array([139.0, 0.0, 0.0]), 2.0),)),
      "`obstacles[0]`: contains the target"),
     ("unreachable depth", dict(target_depth=900.0), "`target_depth`: 900 mm is beyond"),
+    ("target off the path", dict(target=jnp.array([140.0, -5.0, 0.0])),
+     "`target`: [140.0, -5.0, 0.0] is 5 mm from the path (closest point [140.0, 0.0, 0.0])"),
     ("depth before the entry", dict(target_depth=-1.0), "`target_depth`: must be beyond the entry depth"),
     ("theta0 = 0", dict(q0=jnp.zeros(5)), "`q0[4]`: theta0 = 0"),
     ("NaN start", dict(q0=jnp.array([0.0, NAN, 0, 0, 0.5])), "`q0`: must be 5 finite numbers"),
@@ -159,7 +161,8 @@ def test_turning_beyond_the_needle_is_reported_where_and_why():
     # (|theta0 - s / R| > theta(x) past s ~ 67 mm), and so are the paper's paths.
     gentle = dataclasses.replace(arc, bend=jnp.array([1.0, -1.0, 0.0]), length=jnp.asarray(60.0))
     assert scenarios.turning_limit(gentle, [0, 0, 0, 0, theta0], kappa) is None
-    scenario = dataclasses.replace(scenarios.helix(), path=arc, q0=jnp.array([0, 0, 0, 0, theta0]))
+    scenario = dataclasses.replace(scenarios.helix(), path=arc, q0=jnp.array([0, 0, 0, 0, theta0]),
+                                   target=arc.point(arc.length), target_depth=90.0)
     with pytest.warns(UserWarning, match=r"cannot be followed from depth x = .*sin\(theta\) - kappa x is constant"):
         scenario.check()
 
