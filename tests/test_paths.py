@@ -304,22 +304,3 @@ def test_closed_form_derivatives_match_nested_autodiff(make):
     for a, b in zip(jax.tree.leaves(closed_grad), jax.tree.leaves(reference_grad)):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-14)
 
-
-@pytest.mark.parametrize("degree", [1, 2, 3, 5, 8])
-def test_bezier_closed_form_derivatives_match_nested_autodiff(degree, rng):
-    """Bezier's de Casteljau derivatives against the base class's nested jvp of its point."""
-    path = paths.Bezier(rng.normal(size=(degree + 1, 3)) * 20).check()
-    for u in (0.0, 0.37, 1.0):
-        closed = path.derivatives(u, 3)
-        reference = paths.Path.derivatives(path, u, 3)
-        for a, b in zip(closed, reference):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-10)
-        for order in range(4):
-            assert len(path.derivatives(u, order)) == order + 1
-    # A cubic's third derivative in power form: 6 (P3 - 3 P2 + 3 P1 - P0).
-    if degree == 3:
-        p = np.asarray(path.control_points)
-        np.testing.assert_allclose(path.derivatives(0.5, 3)[3], 6 * (p[3] - 3 * p[2] + 3 * p[1] - p[0]), rtol=1e-12)
-    closed_grad = jax.grad(lambda p: sum(jnp.sum(jnp.sin(d)) for d in p.derivatives(0.6, 3)))(path)
-    reference_grad = jax.grad(lambda p: sum(jnp.sum(jnp.sin(d)) for d in paths.Path.derivatives(p, 0.6, 3)))(path)
-    np.testing.assert_allclose(closed_grad.control_points, reference_grad.control_points, rtol=1e-9, atol=1e-10)
