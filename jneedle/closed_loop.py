@@ -350,10 +350,11 @@ def _check_start(path: Path, q0: jax.Array, theta0_hat: Any, owner: str) -> None
     if not (_validate.is_concrete(q0) and all(_validate.is_concrete(leaf) for leaf in jax.tree.leaves(path))):
         return
     starts = q0.reshape(-1, 5)
+    count = starts.shape[0]
     # Padded to a power of two so that the check compiles once per few batch sizes.
-    padded = 1 << (starts.shape[0] - 1).bit_length()
-    starts = jnp.concatenate([starts, jnp.repeat(starts[-1:], padded - starts.shape[0], axis=0)])
-    tube, along = (np.asarray(x)[: q0.reshape(-1, 5).shape[0]] for x in _start_offsets(path, starts))
+    padded = 1 << (count - 1).bit_length()
+    starts = jnp.concatenate([starts, jnp.repeat(starts[-1:], padded - count, axis=0)])
+    tube, along = (np.asarray(x)[:count] for x in _start_offsets(path, starts))
     where = (lambda i: f" (row {i})") if q0.ndim == 2 else (lambda i: "")
     outside = np.nonzero(tube <= MIN_TUBE)[0]
     if outside.size:

@@ -50,8 +50,8 @@ from jneedle.paths import Arc, Helix, Line, Path
 from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 from jneedle.frenet import project
 
-__all__ = ["PAPER_TABLE_I", "Scenario", "ScenarioError", "TurningLimit", "helix", "turning_limit", "obstacle", "paper_scenarios", "perturbed_starts",
-           "required_steps", "straight_line"]
+__all__ = ["PAPER_TABLE_I", "Scenario", "ScenarioError", "TARGET_TOLERANCE", "TurningLimit", "helix", "obstacle",
+           "paper_scenarios", "perturbed_starts", "required_steps", "straight_line", "turning_limit"]
 
 #: Paper's Table I (mm): max |e_y|, max |e_z|, RMSE.
 PAPER_TABLE_I = {
@@ -171,10 +171,13 @@ class Scenario:
             raise ScenarioError("target", f"{np.round(target, 6).tolist()} is {miss:.4g} mm from the path (closest "
                                           f"point {np.round(closest, 3).tolist()}); the path must reach the target "
                                           f"(within {TARGET_TOLERANCE:g} mm)")
-        if math.isfinite(target_depth) and abs(math.sin(q0[4])) + float(self.kappa) * (target_depth - q0[0]) >= 1:
+        try:
+            if math.isfinite(target_depth):
+                required_steps(abs(q0[4]), target_depth - q0[0], float(self.kappa))
+        except ValueError:
             raise ScenarioError("target_depth", f"{target_depth:g} mm is beyond what the needle reaches from "
                                                 f"theta0 = {q0[4]:g} rad (sin(theta) - kappa x is constant and "
-                                                f"sin(theta) <= 1)")
+                                                f"sin(theta) <= 1)") from None
         limit = turning_limit(self.path, q0, float(self.kappa))
         if limit is not None:
             warnings.warn(f"{owner}: {limit.message()}", UserWarning, stacklevel=2)
