@@ -6,11 +6,22 @@ Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
 
 * tracking: mean over time of ``|d|^2`` (mm^2), the squared RMSE;
 * target: ``|p_final - target|^2`` (mm^2);
-* soft clearance: ``-T logsumexp(-sd_k / T)`` over the rows ``k`` and all
-  obstacles (a smooth lower bound of the minimum signed distance ``sd``; the
-  shaft lies on the tip's past trajectory), and the hinge
-  ``T softplus((margin - clearance) / T)`` (mm), ~0 once the clearance
-  exceeds the margin by a few T;
+* soft clearance: ``-T logsumexp(-sd_k / T)`` over the ``n`` rows ``k`` and
+  all obstacles, a smooth lower bound of the exact minimum signed distance
+  ``sd`` (the shaft lies on the tip's past trajectory) that lies within
+  ``T log n`` of it; the temperature is ``T = bias / log n``, so whatever the
+  row count the soft minimum sits at most ``bias`` (default 0.05 mm) below the
+  exact one. The hinge ``h softplus((margin - clearance) / h)`` (mm, ``h`` =
+  0.02 mm) is ~0 once the clearance exceeds the margin by a few ``h``: together,
+  the penalty at ``margin + 0.2`` mm is below 1e-4 of its value at ``margin - 1``
+  mm, for any number of rows (tested with 20,000);
+* reach: the needle's angle to the insertion axis at depth ``x`` is
+  ``asin(sin theta0 + kappa (x - x0))`` whatever the rotation does (the
+  invariant ``sin(theta) - kappa x``, docs/equations.md sec. 1): a path whose
+  tangent is steeper cannot be followed. :func:`reach_penalty` is the mean over
+  the path of ``(relu(path angle - allowed angle) / 0.1 rad)^2``, exactly 0 on a
+  reachable path, with the allowed angle that of the stiffest plant
+  ``kappa_min`` less a relative margin;
 * effort: mean of ``(omega / omega_max)^2`` (spinning drills tissue), and
   the smooth time at saturation, mean of ``sigmoid((|omega_raw| / omega_max - 1) / h)``;
 * alignment: the hinge ``T_a softplus((C_min - C_soft) / T_a)`` on the soft
@@ -31,6 +42,7 @@ Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import jax
@@ -39,6 +51,7 @@ from jax.typing import ArrayLike
 
 from jneedle._pytree import pytree_dataclass
 from jneedle.closed_loop import Trajectory
+from jneedle.numerics import safe_atan2, safe_norm
 from jneedle.paths import Path
 
 __all__ = [
@@ -47,12 +60,15 @@ __all__ = [
     "curvature_penalty",
     "effort",
     "loss_terms",
+    "reach_penalty",
     "saturation_time",
     "soft_alignment",
     "soft_clearance",
     "target_loss",
     "total_loss",
     "tracking_loss",
+    "weighted_terms",
+    "WEIGHTED_TERMS",
 ]
 
 
@@ -68,11 +84,16 @@ class LossWeights:
         saturation: weight of the smooth fraction of time at saturation.
         curvature: weight of the path-curvature penalty.
         margin: required clearance from every obstacle surface (mm).
-        softness: softness length T of the soft-min and the hinge (mm).
+        softness: width ``h`` of the clearance hinge (mm).
+        clearance_bias: the most the soft minimum over the rows may sit below the
+            exact clearance (mm); sets its temperature ``bias / log(rows)``.
         curvature_max: path curvature above which the penalty grows (1/mm).
         alignment: weight of the alignment hinge.
         alignment_min: required smallest cosine ``e.t`` between tip and path tangent.
         alignment_softness: softness ``T_a`` of the alignment soft-min and hinge.
+        reach: weight of :func:`reach_penalty`.
+        reach_margin: relative curvature margin of the reach constraint: the path
+            must be followable by a plant of curvature ``(1 - reach_margin) kappa_min``.
     """
 
     tracking: Any = 10.0
@@ -82,11 +103,14 @@ class LossWeights:
     saturation: Any = 1e-3
     curvature: Any = 1.0
     margin: Any = 2.0
-    softness: Any = 0.5
+    softness: Any = 0.02
+    clearance_bias: Any = 0.05
     curvature_max: Any = 0.02
     alignment: Any = 1.0
     alignment_min: Any = 0.2
     alignment_softness: Any = 0.02
+    reach: Any = 10.0
+    reach_margin: Any = 0.1
 
 
 def _weights(trajectory: Trajectory) -> jax.Array:
@@ -105,12 +129,13 @@ def target_loss(trajectory: Trajectory, target: ArrayLike) -> jax.Array:
     return jnp.dot(offset, offset)
 
 
-def soft_clearance(trajectory: Trajectory, obstacles: Sequence[Any], softness: ArrayLike = 0.5) -> jax.Array:
+def soft_clearance(trajectory: Trajectory, obstacles: Sequence[Any], bias: ArrayLike = 0.05) -> jax.Array:
     """Smooth minimum over active rows and obstacles of the signed surface distance (mm).
 
-    ``-T logsumexp(-sd / T)``: below the true minimum by at most
-    ``T log(count)``, so a conservative clearance. ``inf``-free: without
-    obstacles it returns a large positive number (1e6 mm).
+    ``-T logsumexp(-sd / T)`` with ``T = bias / log(n)`` for ``n`` rows times
+    obstacles: between ``min(sd) - bias`` and ``min(sd)``, a conservative
+    clearance whose error does not grow with the number of rows. ``inf``-free:
+    without obstacles it returns a large positive number (1e6 mm).
     """
     positions = trajectory.state[:, :3]
     if not obstacles:
@@ -119,10 +144,11 @@ def soft_clearance(trajectory: Trajectory, obstacles: Sequence[Any], softness: A
     # Inactive rows (after the stop) are moved far away rather than dropped,
     # which keeps shapes static.
     distances = jnp.where(trajectory.active[None, :], distances, 1e6)
-    return -softness * jax.nn.logsumexp(-distances / softness)
+    temperature = bias / math.log(max(distances.size, 2))
+    return -temperature * jax.nn.logsumexp(-distances / temperature)
 
 
-def clearance_penalty(clearance: ArrayLike, margin: ArrayLike, softness: ArrayLike = 0.5) -> jax.Array:
+def clearance_penalty(clearance: ArrayLike, margin: ArrayLike, softness: ArrayLike = 0.02) -> jax.Array:
     """``T softplus((margin - clearance) / T)`` (mm): ~0 once clear, linear when violated."""
     return softness * jax.nn.softplus((margin - clearance) / softness)
 
@@ -158,6 +184,38 @@ def curvature_penalty(path: Path, curvature_max: ArrayLike, num: int = 33, sharp
     return jnp.mean(sharpness * jax.nn.softplus(excess / sharpness))
 
 
+def reach_penalty(path: Path, start: ArrayLike, kappa_min: ArrayLike, margin: ArrayLike = 0.1,
+                  num: int = 129, scale: float = 0.1) -> jax.Array:
+    """Mean over ``num`` path parameters of ``(relu(alpha - beta) / scale)^2`` (dimensionless).
+
+    ``alpha`` is the angle between the path tangent and the insertion axis x;
+    ``beta = asin(sin theta0 + (1 - margin) kappa_min (x - x0))`` the largest
+    angle a plant of the stiffest curvature ``kappa_min`` (less a relative
+    ``margin``) can have at the path point's depth ``x`` (docs/equations.md
+    sec. 1: ``sin(theta) - kappa x`` is constant). Exactly 0 on a reachable
+    path, smooth (C1) across the boundary. :func:`jneedle.scenarios.turning_limit`
+    is the exact check.
+
+    Args:
+        path: the desired path.
+        start: ``(5,)`` the needle's start (``x0 = start[0]``, ``theta0 = start[4]``) (mm, rad).
+        kappa_min: the smallest plant curvature of the uncertainty (1/mm).
+        margin: relative curvature margin.
+        num: parameters sampled (static).
+        scale: angle scale of the penalty (rad).
+    """
+    start = jnp.asarray(start)
+    u_min, u_max = path.domain
+    geometry = jax.vmap(path.geometry)(jnp.linspace(u_min, u_max, num))
+    tangent = geometry.tangent
+    alpha = safe_atan2(safe_norm(tangent[:, 1:]), tangent[:, 0])
+    sine = jnp.abs(jnp.sin(start[4])) + (1 - margin) * kappa_min * (geometry.point[:, 0] - start[0])
+    # Beyond sin = 1 every angle up to pi/2 is reachable; the clip has no
+    # gradient there, and none is needed.
+    beta = jnp.arcsin(jnp.clip(sine, -1.0, 1.0))
+    return jnp.mean((jax.nn.relu(alpha - beta) / scale) ** 2)
+
+
 def loss_terms(
     path: Path,
     trajectory: Trajectory,
@@ -166,16 +224,24 @@ def loss_terms(
     obstacles: Sequence[Any],
     omega_max: ArrayLike,
     weights: LossWeights,
+    start: ArrayLike | None = None,
+    kappa_min: ArrayLike | None = None,
 ) -> dict[str, jax.Array]:
     """Every term of the loss for one trajectory (unweighted), plus its soft clearance.
 
+    Args:
+        start, kappa_min: the nominal start ``(5,)`` and the stiffest plant
+            curvature (1/mm) of :func:`reach_penalty`; without them the reach term is 0.
+
     Returns:
         dict with ``tracking`` (mm^2), ``target`` (mm^2), ``clearance_penalty``
-        (mm), ``effort``, ``saturation``, ``curvature``, ``alignment_penalty``, and the soft minima
-        ``soft_clearance`` (mm) and ``soft_alignment``.
+        (mm), ``effort``, ``saturation``, ``curvature``, ``alignment_penalty``,
+        ``reach``, and the soft minima ``soft_clearance`` (mm) and ``soft_alignment``.
     """
-    clearance = soft_clearance(trajectory, obstacles, weights.softness)
+    clearance = soft_clearance(trajectory, obstacles, weights.clearance_bias)
     alignment = soft_alignment(trajectory, weights.alignment_softness)
+    reach = (jnp.zeros((), trajectory.distance.dtype) if start is None or kappa_min is None
+             else reach_penalty(path, start, kappa_min, weights.reach_margin))
     return {
         "tracking": tracking_loss(trajectory),
         "target": target_loss(trajectory, target),
@@ -184,19 +250,23 @@ def loss_terms(
         "saturation": saturation_time(trajectory, omega_max),
         "curvature": curvature_penalty(path, weights.curvature_max),
         "alignment_penalty": clearance_penalty(alignment, weights.alignment_min, weights.alignment_softness),
+        "reach": reach,
         "soft_clearance": clearance,
         "soft_alignment": alignment,
     }
 
 
+#: The weighted terms of :func:`total_loss`, with the :class:`LossWeights` field of each.
+WEIGHTED_TERMS = {"tracking": "tracking", "target": "target", "clearance_penalty": "clearance", "effort": "effort",
+                  "saturation": "saturation", "curvature": "curvature", "alignment_penalty": "alignment",
+                  "reach": "reach"}
+
+
+def weighted_terms(terms: dict[str, jax.Array], weights: LossWeights) -> dict[str, jax.Array]:
+    """Each term of :func:`loss_terms` (or its batch mean) times its weight; they sum to :func:`total_loss`."""
+    return {name: getattr(weights, field) * terms[name] for name, field in WEIGHTED_TERMS.items()}
+
+
 def total_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:
     """Weighted sum of the terms of :func:`loss_terms` (each may be a batch mean)."""
-    return (
-        weights.tracking * terms["tracking"]
-        + weights.target * terms["target"]
-        + weights.clearance * terms["clearance_penalty"]
-        + weights.effort * terms["effort"]
-        + weights.saturation * terms["saturation"]
-        + weights.curvature * terms["curvature"]
-        + weights.alignment * terms["alignment_penalty"]
-    )
+    return sum(weighted_terms(terms, weights).values())

@@ -14,7 +14,8 @@ A scenario file is one JSON object (units mm, s, rad)::
         "omega_max": 10.0                      // optional, rotation limit (rad/s), > 0
       },
       "path": {"type": "arc", "start": [0, 0, 0], "tangent": [0.84, 0.54, 0],
-               "bend": [0, -1, 0], "radius": 130.0, "length": 147.8},
+               "bend": [0, -1, 0], "radius": 130.0, "length": 147.8},   // optional, see below
+      "entry": [0, 0, 0],                      // only without "path": the entry point (mm), default 0
       "target": [140, 0, 0],                   // (3,) target point (mm)
       "target_depth": 140.0,                   // optional, stop depth x (mm), default target[0]
       "num_steps": 21457,                      // optional, default: enough to reach target_depth
@@ -31,6 +32,10 @@ fields are those of the classes: ``line`` (start, direction, length), ``arc``
 (start, tangent, bend, radius, length), ``helix`` (start, tangent, normal,
 curvature, torsion, length), ``bezier`` (control_points ``(M, 3)``, M >= 2).
 The needle starts at the path's first point with heading ``(theta0, phi0)``.
+Without ``path`` the file is a planning problem: the path is the straight
+start of :func:`jneedle.tuning.straight_bezier` (from ``entry`` along the
+needle's heading, then straight to the target), which the tuner reshapes
+(``TuningSetup.path_given`` is False; the tuning script then plans from it).
 
 :func:`load_scenario` checks everything in plain Python first (a missing or
 unknown field, a wrong type, a non-finite number, a value out of range, an
@@ -62,8 +67,8 @@ _POSITIVE_PATH_FIELDS = {"length", "radius", "curvature"}
 _NONZERO_PATH_VECTORS = {"direction", "tangent", "bend", "normal"}
 _NEEDLE_REQUIRED = ("kappa", "kappa_hat", "theta0", "k1", "k2")
 _NEEDLE_OPTIONAL = {"phi0": 0.0, "v": 1.0, "dt": 0.01, "omega_max": 10.0}
-_TOP_REQUIRED = ("needle", "path", "target", "obstacles")
-_TOP_OPTIONAL = ("name", "target_depth", "num_steps", "uncertainty", "weights")
+_TOP_REQUIRED = ("needle", "target", "obstacles")
+_TOP_OPTIONAL = ("name", "path", "entry", "target_depth", "num_steps", "uncertainty", "weights")
 _OBSTACLE_FIELDS = {"sphere": (("center", "radius"), ()), "cylinder": (("center", "axis", "radius"), ("length",))}
 
 
@@ -73,11 +78,15 @@ class ScenarioFileError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class TuningSetup:
-    """What a scenario file describes: the scenario and the tuning's uncertainty and loss weights."""
+    """What a scenario file describes: the scenario and the tuning's uncertainty and loss weights.
+
+    ``path_given`` is False for a planning problem (a file without ``path``).
+    """
 
     scenario: Any
     uncertainty: Any
     weights: Any
+    path_given: bool = True
 
 
 class _Reader:
@@ -224,8 +233,16 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> TuningSetup:
                                      f"use a small positive value such as 0.05), got {values['theta0']}")
     for name, default in _NEEDLE_OPTIONAL.items():
         values[name] = reader.number(needle.get(name, default), f"needle.{name}", positive=name != "phi0")
-    path = _parse_path(reader, data["path"])
     target = reader.array(data["target"], "target", "(3,)")
+    if "path" in data:
+        if "entry" in data:
+            reader.fail("entry", "give either `path` (the needle enters at its first point) or `entry`, not both")
+        path = _parse_path(reader, data["path"])
+    else:
+        entry = reader.array(data.get("entry", [0.0, 0.0, 0.0]), "entry", "(3,)")
+        if np.linalg.norm(target - entry) == 0:
+            reader.fail("target", "coincides with the entry point")
+        path = tuning.straight_bezier(np.concatenate([entry, [values["phi0"], values["theta0"]]]), target)
     target_depth = reader.number(data.get("target_depth", float(target[0])), "target_depth")
     obstacles = _parse_obstacles(reader, data["obstacles"])
 
@@ -263,7 +280,7 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> TuningSetup:
     for name, value in spec.items():
         if name not in positive and name != "margin" and value < 0:
             reader.fail(f"weights.{name}", f"must be >= 0, got {value}")
-    return TuningSetup(scenario=scenario, uncertainty=uncertainty, weights=weights)
+    return TuningSetup(scenario=scenario, uncertainty=uncertainty, weights=weights, path_given="path" in data)
 
 
 def _spread(reader: _Reader, value: Any) -> float:

@@ -50,8 +50,9 @@ from jneedle.paths import Arc, Helix, Line, Path
 from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 from jneedle.frenet import project
 
-__all__ = ["PAPER_TABLE_I", "Scenario", "ScenarioError", "TARGET_TOLERANCE", "TurningLimit", "helix", "obstacle",
-           "paper_scenarios", "perturbed_starts", "required_steps", "straight_line", "turning_limit"]
+__all__ = ["PAPER_TABLE_I", "SECOND_OBSTACLE", "Scenario", "ScenarioError", "TARGET_TOLERANCE", "TurningLimit",
+           "helix", "obstacle", "paper_scenarios", "perturbed_starts", "required_steps", "straight_line",
+           "tuning_scenarios", "turning_limit", "two_obstacles"]
 
 #: Paper's Table I (mm): max |e_y|, max |e_z|, RMSE.
 PAPER_TABLE_I = {
@@ -333,6 +334,34 @@ def helix() -> Scenario:
 def paper_scenarios() -> dict[str, Scenario]:
     """The three scenarios of the paper, by name."""
     return {"straight_line": straight_line(), "obstacle": obstacle(), "helix": helix()}
+
+
+#: Where :func:`two_obstacles` puts its second sphere: depth (mm), radius (mm), surface distance to the arc (mm).
+SECOND_OBSTACLE = (105.0, 3.0, 1.0)
+
+
+def two_obstacles() -> Scenario:
+    """The tuning demo: scenario 2 with a second sphere 1 mm from the arc, inside the 2 mm margin.
+
+    A sphere of radius 3 mm whose surface lies 1 mm from the arc at depth
+    105 mm, displaced from the arc along +z (the arc lies in z = 0): the
+    untuned setup passes at ~1 mm, violating the tuner's default 2 mm margin,
+    and misses the target by ~0.3 mm (scenario 2's spinning second half). The
+    arc, start, plant and gains are scenario 2's.
+    """
+    base = obstacle()
+    depth, radius, gap = SECOND_OBSTACLE
+    arc_radius = 130.0
+    centre_y = -math.sqrt(arc_radius**2 - (0.5 * DEPTH) ** 2)
+    on_arc = np.array([depth, centre_y + math.sqrt(arc_radius**2 - (depth - 0.5 * DEPTH) ** 2), 0.0])
+    sphere = Sphere(center=jnp.asarray(on_arc + [0.0, 0.0, radius + gap], dtype=jnp.result_type(float)),
+                    radius=radius)
+    return dataclasses.replace(base, name="two_obstacles", obstacles=base.obstacles + (sphere,))
+
+
+def tuning_scenarios() -> dict[str, Scenario]:
+    """Every built-in scenario by name: the paper's three and :func:`two_obstacles`."""
+    return dict(paper_scenarios(), two_obstacles=two_obstacles())
 
 
 def perturbed_starts(scenario: Scenario, key: jax.Array, num: int = 16, scale: float = 1e-10) -> jax.Array:

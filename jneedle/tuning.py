@@ -1,12 +1,6 @@
-r"""Gradient-based tuning of the FL gains and the planned path, robust over uncertain tissue.
+r"""Tuning of the FL gains and the planned path, robust over uncertain tissue, that can be trusted.
 
-Gradients flow through the whole closed loop: path -> projection -> FL
-controller -> smooth saturation -> exact zero-order-hold model -> the loss
-terms of :mod:`jneedle.objectives`. The loss is a mean over a batch of
-uncertainty samples (plant curvature, initial tip offset and heading,
-imaging noise) drawn from a ``jax.random`` key, one ``vmap``.
-
-Parameters (a dict pytree, the optimizer's leaves):
+What is tuned (a dict pytree, the optimizer's leaves):
 
 * ``gains``: ``log_k1``, ``log_k2``: positive gains by reparametrization
   (``k = exp(log_k)``), never by clipping;
@@ -14,57 +8,93 @@ Parameters (a dict pytree, the optimizer's leaves):
   whose first two control points (entry point and entry tangent) and, by
   option, the last (the target) are fixed.
 
-Optimizer (optax's shape): ``chain(clip_by_global_norm, partition(adam
-for gains, adam for path))`` with a separate learning rate for each; a
-frozen group gets ``set_to_zero``. :func:`make_update` returns the jitted
-pure ``update(params, opt_state, key) -> (params, opt_state, metrics)``.
+Two objectives of the same terms (:mod:`jneedle.objectives`), each a mean over
+needles drawn from :class:`Uncertainty` (plant curvature around the
+scenario's ``kappa``, entry offset and heading, imaging noise):
 
-Training uses the smooth saturation ``omega_max tanh(omega / omega_max)``
-(differentiable everywhere), the damped FL inversion (``TuningProblem.damping``;
-the exact law jumps from +omega_max to -omega_max across the surface
-``a11 = 0``, which makes the loop chaotic and its gradients explode) and the
-closed-form a11/a12 (faster to compile and to differentiate twice);
-:func:`evaluate` measures the tuned result with the hard-saturated controller
-(same damping) on held-out samples.
+* the **objective** (:func:`needle_objective`): the deployed loop, the paper's
+  exact law with hard saturation, no damping, every needle's target error
+  counted (a needle that failed stopped short of the target);
+* the differentiable **surrogate** (:func:`surrogate_loss`): smooth
+  saturation ``omega_max tanh(omega / omega_max)``, the damped inversion
+  (``TuningProblem.damping``; the exact law jumps across ``a11 = 0``, which
+  makes the loop chaotic and its gradients explode) and truncated
+  backpropagation. Only the pathwise estimator uses it.
+
+An estimator of :mod:`jneedle.estimators` turns them into a gradient; the
+optimizer (optax's shape) is ``chain(clip_by_global_norm, partition(adam for
+gains, adam for path))``. :func:`make_update` returns the jitted pure
+``update(params, opt_state, key) -> (params, opt_state, metrics)``.
+
+**Selection** (:func:`optimize`): every ``validate_every`` steps the current
+parameters are scored by the objective on a fixed validation batch (the same
+needles for every candidate: common random numbers) and checked for
+feasibility (:func:`infeasibility`: the path within reach of the stiffest
+plant, :meth:`~jneedle.scenarios.Scenario.check`). The untuned scenario (its own
+path and gains) is candidate 0. The run returns the best feasible candidate, so
+it never ends worse than its start on its own validation objective; before
+and after are then measured on a separate test batch
+(:mod:`jneedle.evaluation`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+import warnings
 from typing import Any, Callable
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jneedle import evaluation as _evaluation
 from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.checkpoints import TuningState
-from jneedle.closed_loop import Trajectory, simulate_batch
+from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 from jneedle.control import FLController
-from jneedle.objectives import LossWeights, loss_terms, total_loss
+from jneedle.estimators import Pathwise
+from jneedle.model import tip_direction
+from jneedle.objectives import LossWeights, loss_terms, weighted_terms
 from jneedle.paths import Bezier, Path
-from jneedle.scenarios import Scenario
+from jneedle.scenarios import Scenario, ScenarioError, turning_limit
 
 __all__ = [
     "TUNE_CHOICES",
+    "Setup",
     "TuningProblem",
     "Uncertainty",
     "bezier_from_path",
     "controller_from_params",
+    "deployed_controller",
     "evaluate",
-    "held_out_metrics",
+    "held_out_test",
+    "infeasibility",
     "initial_params",
+    "initial_state",
+    "kappa_range",
     "loss_and_metrics",
     "make_optimizer",
+    "make_random_search_update",
     "make_update",
+    "needle_objective",
     "optimize",
+    "params_setup",
     "path_from_params",
     "problem_from_scenario",
     "sample_conditions",
+    "selected_setup",
+    "smoothing_scale",
     "step_key",
+    "straight_bezier",
+    "surrogate_loss",
+    "untuned_setup",
+    "validate",
+    "validation_fn",
 ]
 
 #: What :class:`TuningProblem` may tune.
@@ -76,7 +106,8 @@ class Uncertainty:
     """What varies between the needles of a batch.
 
     Attributes:
-        kappa_spread: plant curvature uniform in ``kappa_hat (1 +- spread)`` (relative).
+        kappa_spread: plant curvature uniform in ``kappa (1 +- spread)`` around the
+            scenario's ``kappa`` (relative); the controller keeps its belief ``kappa_hat``.
         offset_std: standard deviation of the initial tip offset in y and z (mm).
         heading_std: standard deviation of the initial ``theta`` and ``phi`` (rad);
             the controller still assumes the nominal ``theta0``.
@@ -90,13 +121,21 @@ class Uncertainty:
     noise_std: float = static_field(default=0.0)
 
 
+def kappa_range(scenario: Scenario, uncertainty: Uncertainty) -> tuple[Any, Any]:
+    """``(kappa_min, kappa_max)`` of the plants drawn by :func:`sample_conditions` (1/mm)."""
+    return scenario.kappa * (1 - uncertainty.kappa_spread), scenario.kappa * (1 + uncertainty.kappa_spread)
+
+
 def sample_conditions(key: jax.Array, scenario: Scenario, uncertainty: Uncertainty, batch: int) -> dict[str, Any]:
-    """A batch of uncertain conditions: ``q0 (B, 5)``, ``kappa (B,)``, ``noise (B, N + 1, 3)`` or None."""
+    """A batch of uncertain conditions: ``q0 (B, 5)``, ``kappa (B,)``, ``noise (B, N + 1, 3)`` or None.
+
+    The plant curvature is uniform in ``scenario.kappa (1 +- kappa_spread)``.
+    """
     q0 = jnp.asarray(scenario.q0)
     dtype = q0.dtype
     k_kappa, k_offset, k_heading, k_noise = jax.random.split(key, 4)
     spread = jnp.asarray(uncertainty.kappa_spread, dtype)
-    kappa = scenario.kappa_hat * (1 + jax.random.uniform(k_kappa, (batch,), dtype, -1.0, 1.0) * spread)
+    kappa = jnp.asarray(scenario.kappa, dtype) * (1 + jax.random.uniform(k_kappa, (batch,), dtype, -1.0, 1.0) * spread)
     offsets = uncertainty.offset_std * jax.random.normal(k_offset, (batch, 2), dtype)
     headings = uncertainty.heading_std * jax.random.normal(k_heading, (batch, 2), dtype)
     starts = jnp.tile(q0, (batch, 1))
@@ -143,6 +182,32 @@ def bezier_from_path(path: Path, degree: int = 5, fix_end: bool = True, num_samp
     return Bezier(jnp.asarray(control, dtype=jnp.result_type(float)))
 
 
+def straight_bezier(q0: Any, target: Any, degree: int = 5) -> Bezier:
+    """The planning start: a Bezier from the entry along the needle's heading, then straight to the target.
+
+    Control point 0 is the entry (``q0[:3]``), 1 lies on the needle's initial
+    direction (``q0[3:]``: phi, theta) at ``|target - entry| / degree``, the
+    others are evenly spaced on the segment from point 1 to the target (the
+    last). Obstacles are ignored: reshaping it around them is the tuner's job.
+
+    Args:
+        q0: ``(5,)`` the needle's start (mm, rad).
+        target: ``(3,)`` the target (mm).
+        degree: the Bezier's degree (>= 3).
+    """
+    if not (isinstance(degree, int) and degree >= 3):
+        raise ValueError(f"straight_bezier: `degree` must be an int >= 3, got {degree!r}.")
+    dtype = jnp.asarray(q0).dtype
+    q0 = np.asarray(q0, dtype=float)
+    entry, target = q0[:3], np.asarray(target, dtype=float)
+    length = float(np.linalg.norm(target - entry))
+    if not length > 0:
+        raise ValueError("straight_bezier: the target coincides with the entry point.")
+    second = entry + np.asarray(tip_direction(jnp.asarray(q0)), dtype=float) * length / degree
+    rest = [second + (target - second) * k / (degree - 1) for k in range(1, degree)]
+    return Bezier(jnp.asarray(np.stack([entry, second, *rest]), dtype=dtype))
+
+
 @pytree_dataclass
 class TuningProblem:
     """Everything fixed during a tuning run.
@@ -153,18 +218,22 @@ class TuningProblem:
         tail: ``(0 or 1, 3)`` fixed last control point (the target) (mm).
         uncertainty: :class:`Uncertainty` of the batch.
         weights: :class:`~jneedle.objectives.LossWeights`.
-        damping: the controller's damped inversion ``epsilon`` (mm/rad), see
+        damping: the surrogate's damped inversion ``epsilon`` (mm/rad), see
             :class:`~jneedle.control.FLController`: the exact law's jump across
             ``a11 = 0`` makes the closed loop chaotic and its gradients explode
             (~1e45 after 500 steps); ``epsilon = 0.01`` keeps them ~1e-2.
+            The objective (validation, test) always uses the exact law.
+        sigma_gains: smoothing scale of the log-gains for the zeroth-order estimator.
+        sigma_path: smoothing scale of the free control points (mm).
+        target_radius: radius of the target region a needle must reach to succeed (mm).
         tune: ``"gains"``, ``"path"`` or ``"both"`` (static).
         batch: uncertainty samples per step (static).
-        checkpoint: ``jax.checkpoint`` the rollout's scan body (static).
-        truncate_gradient: truncated backpropagation window in steps, 0 for
-            exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
+        checkpoint: ``jax.checkpoint`` the surrogate rollout's scan body (static).
+        truncate_gradient: truncated backpropagation window of the surrogate in
+            steps, 0 for exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
         fixed_path: if not None, the path used whatever ``params["path"]``
             holds (gains-only tuning on the scenario's own path, not a Bezier fit).
-        devices: a tuple of devices to shard the batch over (static), see
+        devices: a tuple of devices to shard batches over (static), see
             :func:`~jneedle.closed_loop.simulate_batch`; None: one device.
     """
 
@@ -174,6 +243,9 @@ class TuningProblem:
     uncertainty: Uncertainty
     weights: LossWeights
     damping: Any = 0.01
+    sigma_gains: Any = 0.05
+    sigma_path: Any = 0.5
+    target_radius: Any = 0.5
     tune: str = static_field(default="both")
     batch: int = static_field(default=8)
     checkpoint: bool = static_field(default=True)
@@ -185,12 +257,14 @@ class TuningProblem:
 def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None = None,
                           weights: LossWeights | None = None, tune: str = "both", batch: int = 8,
                           degree: int = 5, fix_end: bool = True, damping: float = 0.01,
-                          truncate_gradient: int = 200, checkpoint: bool = True
+                          truncate_gradient: int = 200, checkpoint: bool = True, init: str = "path",
+                          sigma_gains: float = 0.05, sigma_path: float = 0.5, target_radius: float = 0.5
                           ) -> tuple[TuningProblem, dict[str, Any]]:
     """A :class:`TuningProblem` and its starting parameters for a scenario.
 
-    The scenario's path becomes the starting Bezier (itself if it is one,
-    else :func:`bezier_from_path` of ``degree``), the starting gains are the
+    The starting Bezier is the scenario's path (itself if it is one, else
+    :func:`bezier_from_path` of ``degree``), or with ``init="straight"`` the
+    planning start :func:`straight_bezier`; the starting gains are the
     scenario's ``k1``, ``k2``. With ``tune="gains"`` the scenario's own path
     is used as it is (``TuningProblem.fixed_path``).
 
@@ -202,12 +276,14 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
         batch: uncertainty samples per step.
         degree: Bezier degree when the path is not a Bezier (>= 3).
         fix_end: keep the path's last point (the target) fixed.
-        damping: the controller's damped inversion (mm/rad), see :class:`TuningProblem`.
-        truncate_gradient: truncated-backpropagation window (steps, 0: exact
-            gradients). At the paper's stiff gains the exact gradient through
-            20,000 steps reaches ~1e15 (chaotic spinning); 200 steps (2 mm of
-            insertion, several closed-loop time constants) keeps it ~1e-2.
+        damping: the surrogate's damped inversion (mm/rad), see :class:`TuningProblem`.
+        truncate_gradient: the surrogate's truncated-backpropagation window
+            (steps, 0: exact gradients). At the paper's stiff gains the exact
+            gradient through 20,000 steps reaches ~1e15 (chaotic spinning); 200
+            steps (2 mm of insertion) keeps it ~1e-2.
         checkpoint: ``jax.checkpoint`` the scan body.
+        init: ``"path"`` (the scenario's path) or ``"straight"`` (:func:`straight_bezier`).
+        sigma_gains, sigma_path, target_radius: see :class:`TuningProblem`.
 
     Raises:
         ValueError: an invalid choice, before anything is traced.
@@ -215,20 +291,32 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
     scenario.check()
     if tune not in TUNE_CHOICES:
         raise ValueError(f"problem_from_scenario: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
+    if init not in ("path", "straight"):
+        raise ValueError(f"problem_from_scenario: `init` must be 'path' or 'straight', got {init!r}.")
+    if init == "straight" and tune == "gains":
+        raise ValueError("problem_from_scenario: `init='straight'` plans a path; it needs `tune` 'path' or 'both'.")
     if not (isinstance(batch, int) and batch >= 1):
         raise ValueError(f"problem_from_scenario: `batch` must be an int >= 1, got {batch!r}.")
     if not (isinstance(truncate_gradient, int) and truncate_gradient >= 0):
         raise ValueError(f"problem_from_scenario: `truncate_gradient` must be an int >= 0, got {truncate_gradient!r}.")
-    if not damping >= 0:
-        raise ValueError(f"problem_from_scenario: `damping` must be >= 0 (mm/rad), got {damping!r}.")
-    bezier = scenario.path if isinstance(scenario.path, Bezier) else bezier_from_path(scenario.path, degree, fix_end)
+    for name, value, low in (("damping", damping, 0.0), ("sigma_gains", sigma_gains, None),
+                             ("sigma_path", sigma_path, None), ("target_radius", target_radius, None)):
+        if not (math.isfinite(value) and (value >= low if low is not None else value > 0)):
+            allowed = ">= 0" if low is not None else "> 0"
+            raise ValueError(f"problem_from_scenario: `{name}` must be finite and {allowed}, got {value!r}.")
+    if init == "straight":
+        bezier = straight_bezier(scenario.q0, scenario.target, degree)
+    else:
+        bezier = scenario.path if isinstance(scenario.path, Bezier) else bezier_from_path(scenario.path, degree,
+                                                                                          fix_end)
     points = jnp.asarray(bezier.control_points, jnp.asarray(scenario.q0).dtype)
     if points.shape[0] < (4 if fix_end else 3):
         raise ValueError(f"problem_from_scenario: the Bezier needs at least {4 if fix_end else 3} control points "
                          f"to have a free one, got {points.shape[0]}.")
     problem = TuningProblem(scenario=scenario, head=points[:2], tail=points[-1:] if fix_end else points[:0],
                             uncertainty=Uncertainty() if uncertainty is None else uncertainty,
-                            weights=LossWeights() if weights is None else weights, damping=damping, tune=tune,
+                            weights=LossWeights() if weights is None else weights, damping=damping,
+                            sigma_gains=sigma_gains, sigma_path=sigma_path, target_radius=target_radius, tune=tune,
                             batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient,
                             fixed_path=scenario.path if tune == "gains" else None)
     return problem, initial_params(Bezier(points), scenario.k1, scenario.k2, fix_end)
@@ -243,6 +331,18 @@ def initial_params(problem_path: Bezier, k1: float, k2: float, fix_end: bool = T
             "path": free}
 
 
+def smoothing_scale(problem: TuningProblem, params: dict[str, Any]) -> dict[str, Any]:
+    """Per-leaf scales like ``params``: ``sigma_gains``, ``sigma_path``, 0 for a group not tuned.
+
+    The zeroth-order estimator perturbs by them; every estimator reports its
+    variance in the coordinates ``params / scale``.
+    """
+    gains = problem.sigma_gains if problem.tune in ("gains", "both") else 0.0
+    path = problem.sigma_path if problem.tune in ("path", "both") else 0.0
+    return {"gains": jax.tree.map(lambda x: jnp.full_like(x, gains), params["gains"]),
+            "path": jnp.full_like(params["path"], path)}
+
+
 def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Path:
     """The Bezier of the current parameters (fixed head and tail around the free points).
 
@@ -254,60 +354,83 @@ def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Path:
 
 
 def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, saturation: str = "smooth",
-                           lie_derivatives: str = "closed_form") -> FLController:
-    """The :class:`~jneedle.control.FLController` of the current gains."""
+                           lie_derivatives: str = "closed_form", damping: Any = None) -> FLController:
+    """The :class:`~jneedle.control.FLController` of the current gains (default: the surrogate's)."""
     scenario = problem.scenario
     return FLController(k1=jnp.exp(params["gains"]["log_k1"]), k2=jnp.exp(params["gains"]["log_k2"]),
-                        kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max, damping=problem.damping,
+                        kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max,
+                        damping=problem.damping if damping is None else damping,
                         saturation=saturation, lie_derivatives=lie_derivatives)
 
 
-def _simulate(scenario: Scenario, path: Path, controller: FLController, conditions: dict, **kwargs) -> Trajectory:
-    return simulate_batch(
-        path, conditions["q0"], controller, kappa=conditions["kappa"], num_steps=scenario.num_steps,
-        v=scenario.v, dt=scenario.dt, target_depth=scenario.target_depth, theta0_hat=scenario.q0[4],
-        position_noise=conditions["noise"], **kwargs)
+def deployed_controller(problem: TuningProblem, params: dict[str, Any]) -> FLController:
+    """The controller the objective measures: the exact law, hard saturation, no damping."""
+    return controller_from_params(problem, params, saturation="hard", damping=0.0)
 
 
-def _rollouts(problem: TuningProblem, params, key, batch: int, saturation: str, checkpoint: bool,
-              truncate_gradient: int = 0):
-    conditions = sample_conditions(key, problem.scenario, problem.uncertainty, batch)
+def _run_kwargs(scenario: Scenario) -> dict[str, Any]:
+    return dict(num_steps=scenario.num_steps, v=scenario.v, dt=scenario.dt, target_depth=scenario.target_depth,
+                theta0_hat=scenario.q0[4])
+
+
+def _needle_value(problem: TuningProblem, path: Path, trajectory: Trajectory, surrogate: bool):
+    """``(objective value, aux)`` of one needle: the weighted terms, and the metrics for the progress line."""
+    scenario = problem.scenario
+    terms = loss_terms(path, trajectory, target=scenario.target, obstacles=scenario.obstacles,
+                       omega_max=scenario.omega_max, weights=problem.weights, start=scenario.q0,
+                       kappa_min=kappa_range(scenario, problem.uncertainty)[0])
+    if surrogate:
+        # A needle that stopped on a failure (singular alignment, left the
+        # tube) is frozen short of the target: its error counts, but its
+        # gradient, through the steps before the stop, says nothing about
+        # the target; the alignment term is what steers it away from failing.
+        terms["target"] = jnp.where(trajectory.succeeded, terms["target"], jax.lax.stop_gradient(terms["target"]))
+    weighted = weighted_terms(terms, problem.weights)
+    aux = {f"w_{name}": value for name, value in weighted.items()}
+    aux.update(soft_clearance=terms["soft_clearance"], soft_alignment=terms["soft_alignment"],
+               rmse=_metrics.rmse(trajectory), target_error=_metrics.target_error(trajectory, scenario.target),
+               clearance=_metrics.clearance(trajectory, scenario.obstacles),
+               succeeded=trajectory.succeeded.astype(trajectory.distance.dtype))
+    return sum(weighted.values()), aux
+
+
+def surrogate_loss(params: dict[str, Any], condition: dict[str, Any], problem: TuningProblem):
+    """``(loss, aux)`` of one needle (``condition``: one row of :func:`sample_conditions`) for the surrogate loop.
+
+    Smooth saturation, damped inversion, truncated backpropagation: the
+    differentiable stand-in of :func:`needle_objective` that :class:`~jneedle.estimators.Pathwise` differentiates.
+    """
     path = path_from_params(problem, params)
-    controller = controller_from_params(problem, params, saturation=saturation)
-    trajectories = _simulate(problem.scenario, path, controller, conditions, checkpoint=checkpoint,
-                             truncate_gradient=truncate_gradient, devices=problem.devices)
-    return path, trajectories
+    trajectory = simulate(path, condition["q0"], controller_from_params(problem, params), kappa=condition["kappa"],
+                          position_noise=condition["noise"], checkpoint=problem.checkpoint,
+                          truncate_gradient=problem.truncate_gradient, **_run_kwargs(problem.scenario))
+    return _needle_value(problem, path, trajectory, surrogate=True)
+
+
+def needle_objective(params: dict[str, Any], condition: dict[str, Any], problem: TuningProblem):
+    """``(objective, aux)`` of one needle for the deployed loop (:func:`deployed_controller`)."""
+    path = path_from_params(problem, params)
+    trajectory = simulate(path, condition["q0"], deployed_controller(problem, params), kappa=condition["kappa"],
+                          position_noise=condition["noise"], **_run_kwargs(problem.scenario))
+    return _needle_value(problem, path, trajectory, surrogate=False)
 
 
 def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProblem):
-    """The batch-mean loss and its terms (smooth saturation), for ``jax.value_and_grad(..., has_aux=True)``.
+    """The batch-mean surrogate loss and its terms, for ``jax.value_and_grad(..., has_aux=True)``.
 
-    Every term is the mean over the batch, but the target term, which is the
-    mean over the members that reached the end (ok or reached_end status).
+    One :func:`~jneedle.closed_loop.simulate_batch` call (sharded over
+    ``problem.devices``); its gradient is the :class:`~jneedle.estimators.Pathwise`
+    estimate on the same needles.
     """
-    scenario = problem.scenario
-    path, trajectories = _rollouts(problem, params, key, problem.batch, "smooth", problem.checkpoint,
-                                   problem.truncate_gradient)
-    terms = jax.vmap(lambda t: loss_terms(path, t, target=scenario.target, obstacles=scenario.obstacles,
-                                          omega_max=scenario.omega_max, weights=problem.weights))(trajectories)
-    mean_terms = jax.tree.map(jnp.mean, terms)
-    # A member that stopped on a failure (singular alignment, left the tube)
-    # is frozen short of the target: its target error measures where it
-    # stopped, and its gradient, through the steps before the stop, says
-    # nothing about the target. The target term averages the members that
-    # got there; the alignment term is what steers the others away from failing.
-    succeeded = trajectories.succeeded.astype(terms["target"].dtype)
-    mean_terms["target"] = jnp.sum(succeeded * terms["target"]) / jnp.maximum(jnp.sum(succeeded), 1)
-    loss = total_loss(mean_terms, problem.weights)
-    aux = dict(mean_terms)
-    aux["rmse"] = jnp.mean(jax.vmap(_metrics.rmse)(trajectories))
-    aux["target_error"] = jnp.mean(jax.vmap(lambda t: _metrics.target_error(t, scenario.target))(trajectories))
-    aux["clearance"] = jnp.min(jax.vmap(lambda t: _metrics.clearance(t, scenario.obstacles))(trajectories))
-    aux["alignment"] = jnp.min(jnp.where(trajectories.active, trajectories.alignment, jnp.inf))
-    aux["success"] = jnp.mean(trajectories.succeeded.astype(loss.dtype))
-    aux["k1"] = jnp.exp(params["gains"]["log_k1"])
-    aux["k2"] = jnp.exp(params["gains"]["log_k2"])
-    return loss, aux
+    conditions = sample_conditions(key, problem.scenario, problem.uncertainty, problem.batch)
+    path = path_from_params(problem, params)
+    trajectories = simulate_batch(path, conditions["q0"], controller_from_params(problem, params),
+                                  kappa=conditions["kappa"], position_noise=conditions["noise"],
+                                  checkpoint=problem.checkpoint, truncate_gradient=problem.truncate_gradient,
+                                  devices=problem.devices, **_run_kwargs(problem.scenario))
+    values, aux = jax.vmap(lambda t: _needle_value(problem, path, t, surrogate=True))(trajectories)
+    aux = {name: jnp.mean(value) for name, value in aux.items()}
+    return jnp.mean(values), aux
 
 
 @functools.lru_cache(maxsize=None)
@@ -326,64 +449,194 @@ def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip
     return optax.chain(optax.clip_by_global_norm(clip), optax.partition({"gains": gains, "path": path}, labels))
 
 
-@functools.partial(jax.jit, static_argnames="optimizer")
-def _update(params, opt_state, key, problem, optimizer):
-    (loss, aux), grads = jax.value_and_grad(loss_and_metrics, has_aux=True)(params, key, problem)
+@functools.partial(jax.jit, static_argnames=("optimizer", "estimator"))
+def _update(params, opt_state, key, problem, optimizer, estimator):
+    needles_key, perturbation_key = jax.random.split(key)
+    conditions = sample_conditions(needles_key, problem.scenario, problem.uncertainty, problem.batch)
+    grads, info = estimator.estimate(functools.partial(surrogate_loss, problem=problem),
+                                     functools.partial(needle_objective, problem=problem), params, conditions,
+                                     perturbation_key, smoothing_scale(problem, params))
     updates, opt_state = optimizer.update(grads, opt_state, params)
-    params = optax.apply_updates(params, updates)
-    aux = dict(aux, loss=loss, grad_norm=optax.tree.norm(grads))
-    return params, opt_state, aux
+    new_params = optax.apply_updates(params, updates)
+    info = dict(info, loss=info["value"], grad_norm=optax.tree.norm(grads), k1=jnp.exp(params["gains"]["log_k1"]),
+                k2=jnp.exp(params["gains"]["log_k2"]))
+    return new_params, opt_state, info
 
 
-def make_update(problem: TuningProblem, optimizer: optax.GradientTransformation) -> Callable:
+def make_update(problem: TuningProblem, optimizer: optax.GradientTransformation, estimator: Any = None) -> Callable:
     """The jitted pure ``update(params, opt_state, key) -> (params, opt_state, metrics)``.
 
-    One module-level ``jit`` with the problem as a pytree argument: problems
-    that differ only in array values (another scenario of the same shapes)
-    and repeated calls share one compilation.
+    ``estimator``: one of :mod:`jneedle.estimators` (default
+    :class:`~jneedle.estimators.Pathwise`). The metrics are those of the
+    parameters the step starts from (``loss``: the estimator's mean value, the
+    surrogate's for pathwise, the perturbed objective's otherwise; the weighted
+    terms ``w_*``; ``grad_norm``; ``k1``, ``k2``). One module-level ``jit``
+    with the problem as a pytree argument: problems that differ only in array
+    values share one compilation.
     """
-    return functools.partial(_update, problem=problem, optimizer=optimizer)
+    return functools.partial(_update, problem=problem, optimizer=optimizer,
+                             estimator=Pathwise() if estimator is None else estimator)
 
 
-def held_out_metrics(scenario: Scenario, path: Path, controller: FLController, uncertainty: Uncertainty,
-                     key: jax.Array, batch: int) -> tuple[dict, Trajectory]:
-    """Metrics of any path and controller on ``batch`` uncertainty samples drawn from ``key``.
+@functools.partial(jax.jit, static_argnames=("population",))
+def _random_search_update(params, opt_state, key, problem, population):
+    needles_key, perturbation_key = jax.random.split(key)
+    conditions = sample_conditions(needles_key, problem.scenario, problem.uncertainty, problem.batch)
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    scale = jax.flatten_util.ravel_pytree(smoothing_scale(problem, params))[0].astype(flat.dtype)
+    noise = jax.random.normal(perturbation_key, (population, flat.size), flat.dtype)
+    # Row 0 is the incumbent: it is re-scored on this step's needles with the
+    # candidates (common random numbers), so it is replaced only by a candidate
+    # better on the same needles.
+    points = jnp.concatenate([flat[None], flat + scale * noise])
+    values, aux = jax.vmap(lambda point: jax.vmap(lambda c: needle_objective(unravel(point), c, problem))(
+        conditions))(points)
+    means = jnp.mean(values, axis=1)
+    best = jnp.argmin(jnp.where(jnp.isfinite(means), means, jnp.inf))
+    info = {name: jnp.mean(value[0]) for name, value in aux.items()}
+    info.update(loss=means[0], value=means[0], grad_norm=jnp.linalg.norm((points[best] - flat) / jnp.where(
+        scale > 0, scale, 1.0)), k1=jnp.exp(params["gains"]["log_k1"]), k2=jnp.exp(params["gains"]["log_k2"]))
+    return unravel(points[best]), opt_state, info
 
-    The same ``key`` and ``batch`` give the same samples whatever the path and
-    controller, so untuned and tuned results compare on the same needles.
+
+def make_random_search_update(problem: TuningProblem, population: int = 8) -> Callable:
+    """The derivative-free baseline: an elitist random search, ``update(params, opt_state, key)`` like :func:`make_update`.
+
+    Each step draws ``population`` candidates ``params + s eps`` (``s``:
+    :func:`smoothing_scale`, ``eps ~ N(0, I)``) and moves to the best of them
+    and the incumbent on the step's needles (the objective of the deployed
+    loop; common random numbers). ``(population + 1) batch`` forward
+    rollouts per step; ``opt_state`` is unused (pass ``()``). Plugs into
+    :func:`optimize` (validation selection) like a gradient method; it is
+    what the estimators must beat (``benchmarks/tuning.py``).
+    """
+    if isinstance(population, bool) or not isinstance(population, int) or population < 1:
+        raise ValueError(f"make_random_search_update: `population` must be an int >= 1, got {population!r}.")
+    return functools.partial(_random_search_update, problem=problem, population=population)
+
+
+@functools.partial(jax.jit, static_argnames=("with_metrics", "keep_every"))
+def _objective_batch(problem: TuningProblem, path: Path, controller: FLController, conditions: dict,
+                     with_metrics: bool = False, keep_every: int = 0):
+    """Per-needle objective values and aux of the deployed loop; optionally Table I metrics and thinned rows.
+
+    Only what is asked leaves the function: a full batch of trajectories
+    (19 arrays of ``B x (N + 1)``) would cost more to write out than the
+    rollout itself.
+    """
+    scenario = problem.scenario
+    trajectories = simulate_batch(path, conditions["q0"], controller, kappa=conditions["kappa"],
+                                  position_noise=conditions["noise"], devices=problem.devices,
+                                  **_run_kwargs(scenario))
+    values, aux = jax.vmap(lambda t: _needle_value(problem, path, t, surrogate=False))(trajectories)
+    result = {"values": values, "aux": aux}
+    if with_metrics:
+        result["metrics"] = jax.vmap(lambda t: _metrics.tracking_metrics(
+            path, t, target=scenario.target, obstacles=scenario.obstacles, omega_max=scenario.omega_max))(trajectories)
+    if keep_every:
+        result["trajectories"] = jax.tree.map(lambda x: x[:, ::keep_every] if x.ndim >= 2 else x, trajectories)
+    return result
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """A concrete candidate: a path and the deployed controller's gains.
+
+    Attributes:
+        path: the planned path.
+        k1: gain (1/mm^2).
+        k2: gain (1/mm).
+        label: where it came from (``"untuned"``, ``"step 12"``).
+    """
+
+    path: Path
+    k1: float
+    k2: float
+    label: str = ""
+
+    def controller(self, problem: TuningProblem) -> FLController:
+        scenario = problem.scenario
+        return FLController(k1=self.k1, k2=self.k2, kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max)
+
+
+def untuned_setup(problem: TuningProblem) -> Setup:
+    """The scenario as given: its own path and gains."""
+    scenario = problem.scenario
+    return Setup(scenario.path, float(scenario.k1), float(scenario.k2), "untuned")
+
+
+def params_setup(problem: TuningProblem, params: dict[str, Any], label: str = "") -> Setup:
+    """The :class:`Setup` of a parameter pytree."""
+    return Setup(path_from_params(problem, params), float(jnp.exp(params["gains"]["log_k1"])),
+                 float(jnp.exp(params["gains"]["log_k2"])), label)
+
+
+def infeasibility(problem: TuningProblem, path: Path) -> str | None:
+    """Why ``path`` may not be returned, or None when it may.
+
+    A path is feasible when the stiffest plant of the uncertainty
+    (``kappa_min``) can follow it (:func:`~jneedle.scenarios.turning_limit`) and
+    the scenario with this path passes :meth:`~jneedle.scenarios.Scenario.check`
+    (target on the path, entry and target outside the obstacles, finite values).
+    """
+    scenario = problem.scenario
+    points = [np.asarray(leaf) for leaf in jax.tree.leaves(path)]
+    if not all(np.all(np.isfinite(p)) for p in points):
+        return "the path has non-finite values"
+    kappa_min = float(kappa_range(scenario, problem.uncertainty)[0])
+    limit = turning_limit(path, scenario.q0, kappa_min)
+    if limit is not None:
+        return f"out of reach of the stiffest plant (kappa = {kappa_min:.4g} /mm): {limit.message()}"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            dataclasses.replace(scenario, path=path).check()
+    except (ScenarioError, ValueError) as error:
+        return str(error)
+    return None
+
+
+def validate(problem: TuningProblem, setup: Setup, conditions: dict[str, Any]) -> dict[str, Any]:
+    """The objective of ``setup`` on fixed needles, and its feasibility.
 
     Returns:
-        ``(metrics, trajectories)``; metrics (floats, mm) has ``rmse``,
-        ``target_error``, ``max_abs_e_y``, ``max_abs_e_z`` and
-        ``saturated_fraction`` (means over the batch), ``rmse_worst`` and
-        ``target_error_worst`` (maxima), ``clearance`` (the batch's minimum),
-        ``success`` (fraction with status ok or reached end) and
-        ``statuses`` (count per :class:`~jneedle.closed_loop.Status` name).
-        A member that failed is included with the rows it ran.
+        dict with ``objective`` (mean over the needles; ``inf`` when infeasible
+        or not finite), ``feasible`` (bool), ``reason`` (None or why not), the
+        mean weighted terms ``w_*``, ``success`` (fraction of needles with
+        status ok or reached end) and ``label``.
     """
-    from jneedle.closed_loop import Status
-
-    conditions = sample_conditions(key, scenario, uncertainty, batch)
-    trajectories = _simulate(scenario, path, controller, conditions)
-    summary = jax.vmap(lambda t: _metrics.tracking_metrics(path, t, target=scenario.target,
-                                                           obstacles=scenario.obstacles,
-                                                           omega_max=scenario.omega_max))(trajectories)
-    result = {name: float(jnp.mean(getattr(summary, name)))
-              for name in ("rmse", "target_error", "max_abs_e_y", "max_abs_e_z", "saturated_fraction")}
-    result["rmse_worst"] = float(jnp.max(summary.rmse))
-    result["target_error_worst"] = float(jnp.max(summary.target_error))
-    result["clearance"] = float(jnp.min(summary.clearance))
-    result["success"] = float(jnp.mean(trajectories.succeeded))
-    codes = np.asarray(trajectories.status)
-    result["statuses"] = {status.name: int(np.sum(codes == status)) for status in Status if np.any(codes == status)}
-    return result, trajectories
+    reason = infeasibility(problem, setup.path)
+    result = _objective_batch(problem, setup.path, setup.controller(problem), conditions)
+    values, aux = result["values"], result["aux"]
+    objective = float(jnp.mean(values))
+    if reason is None and not math.isfinite(objective):
+        reason = "the objective is not finite"
+    summary = {name: float(jnp.mean(value)) for name, value in aux.items() if name.startswith("w_")}
+    return dict(summary, label=setup.label, objective=objective if reason is None else math.inf,
+                raw_objective=objective, feasible=reason is None, reason=reason,
+                success=float(jnp.mean(aux["succeeded"])))
 
 
-def evaluate(problem: TuningProblem, params: dict[str, Any], key: jax.Array, batch: int) -> tuple[dict, Trajectory]:
-    """:func:`held_out_metrics` of the current parameters with the real (hard-saturated) controller."""
-    return held_out_metrics(problem.scenario, path_from_params(problem, params),
-                            controller_from_params(problem, params, saturation="hard"), problem.uncertainty, key,
-                            batch)
+def evaluate(problem: TuningProblem, setup: Setup, key: jax.Array, batch: int, keep_every: int = 0
+             ) -> tuple[_evaluation.Outcomes, Trajectory | None]:
+    """Per-needle :class:`~jneedle.evaluation.Outcomes` of ``setup`` on ``batch`` needles drawn from ``key``.
+
+    The same ``key`` and ``batch`` give the same needles whatever the setup,
+    so setups compare paired (:func:`jneedle.evaluation.compare`). The
+    deployed controller (exact law, hard saturation); the per-needle
+    objective is included. Every row counts for the metrics (the clearance
+    is the exact minimum over the shaft).
+
+    Args:
+        keep_every: if > 0, also return the trajectories with every
+            ``keep_every``-th row (for plots); else None.
+    """
+    conditions = sample_conditions(key, problem.scenario, problem.uncertainty, batch)
+    result = _objective_batch(problem, setup.path, setup.controller(problem), conditions, with_metrics=True,
+                              keep_every=keep_every)
+    outcomes = _evaluation.outcomes(result["metrics"], margin=float(problem.weights.margin),
+                                    target_radius=float(problem.target_radius), objective=result["values"])
+    return outcomes, result.get("trajectories")
 
 
 def step_key(key: jax.Array, step: int) -> jax.Array:
@@ -395,10 +648,26 @@ def step_key(key: jax.Array, step: int) -> jax.Array:
     return jax.random.fold_in(key, step)
 
 
+def selected_setup(problem: TuningProblem, state: TuningState) -> Setup:
+    """The setup :func:`optimize` selected: the untuned scenario (``best_step = -1``) or the best iterate."""
+    if state.best_step < 0:
+        return untuned_setup(problem)
+    return params_setup(problem, state.best_params, f"step {state.best_step}")
+
+
 def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array,
-             callback: Callable | None = None, checkpoint_every: int = 0,
+             validate_fn: Callable | None = None, validate_every: int = 1, callback: Callable | None = None,
+             validation_callback: Callable | None = None, checkpoint_every: int = 0,
              save: Callable | None = None) -> TuningState:
-    """Runs ``update`` from ``state.step`` to ``steps``; resumable, interruptible.
+    """Runs ``update`` from ``state.step`` to ``steps`` with validation selection; resumable, interruptible.
+
+    Selection: ``validate_fn(params, step) -> dict`` (from :func:`validate`;
+    ``objective`` inf when infeasible) scores the parameters after step 0 (the
+    start), every ``validate_every`` steps and after the last; the state keeps
+    the best (``best_params``, ``best_step``, ``best_objective``), the untuned
+    candidate (``best_step = -1``) included when the caller seeded the state
+    with it. Ties keep the earlier candidate, so a run where every step is
+    worse returns its start.
 
     Args:
         update: from :func:`make_update`.
@@ -406,27 +675,51 @@ def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array
             or one loaded from a checkpoint).
         steps: total number of steps of the run.
         key: the run's training key; step ``k`` uses :func:`step_key` ``(key, k)``.
+        validate_fn: the validation score; None: no selection (the last iterate).
+        validate_every: steps between validations (>= 1).
         callback: ``callback(state, metrics)`` after each step (progress lines).
+        validation_callback: ``validation_callback(state, record)`` after each validation.
         checkpoint_every: call ``save(state)`` every this many steps (0: never);
             ``save`` is also called after the last step and on ``KeyboardInterrupt``
             (then re-raised), so an interrupted run can resume where it stopped.
         save: ``save(state)``, e.g. :func:`~jneedle.checkpoints.save_checkpoint` bound to a file.
 
     Returns:
-        The final state; ``history`` has one dict of floats per step.
+        The final state; ``history`` has one dict of floats per step,
+        ``validation`` one record per validation.
     """
-    params, opt_state, history = state.params, state.opt_state, list(state.history)
-    step = state.step
+    if not (isinstance(validate_every, int) and validate_every >= 1):
+        raise ValueError(f"optimize: `validate_every` must be an int >= 1, got {validate_every!r}.")
+
+    def validated(state: TuningState) -> TuningState:
+        if validate_fn is None or any(record["step"] == state.step for record in state.validation):
+            return state
+        record = dict(validate_fn(state.params, state.step), step=state.step)
+        improved = record["objective"] < state.best_objective
+        state = dataclasses.replace(
+            state, validation=state.validation + (record,),
+            best_params=state.params if improved else state.best_params,
+            best_step=state.step if improved else state.best_step,
+            best_objective=record["objective"] if improved else state.best_objective)
+        if validation_callback is not None:
+            validation_callback(state, record)
+        return state
+
     try:
-        while step < steps:
-            params, opt_state, metrics = update(params, opt_state, step_key(key, step))
+        # Idempotent: a run resumed from a checkpoint saved between a step and
+        # its validation validates it now, as the uninterrupted run did.
+        if state.step == 0 or state.step % validate_every == 0 or state.step == steps:
+            state = validated(state)
+        while state.step < steps:
+            params, opt_state, metrics = update(state.params, state.opt_state, step_key(key, state.step))
             metrics = {name: float(value) for name, value in metrics.items()}
-            step += 1
-            history.append(metrics)
-            state = TuningState(step=step, params=params, opt_state=opt_state, history=tuple(history))
+            state = dataclasses.replace(state, step=state.step + 1, params=params, opt_state=opt_state,
+                                        history=state.history + (metrics,))
             if callback is not None:
                 callback(state, metrics)
-            if save is not None and checkpoint_every and step % checkpoint_every == 0 and step < steps:
+            if state.step % validate_every == 0 or state.step == steps:
+                state = validated(state)
+            if save is not None and checkpoint_every and state.step % checkpoint_every == 0 and state.step < steps:
                 save(state)
     except KeyboardInterrupt:
         if save is not None:
@@ -435,3 +728,38 @@ def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array
     if save is not None:
         save(state)
     return state
+
+
+def initial_state(problem: TuningProblem, params: dict[str, Any], opt_state: Any,
+                  validation_needles: dict[str, Any]) -> TuningState:
+    """A fresh run's :class:`~jneedle.checkpoints.TuningState`, the untuned scenario validated as candidate ``-1``."""
+    record = dict(validate(problem, untuned_setup(problem), validation_needles), step=-1)
+    return TuningState(step=0, params=params, opt_state=opt_state, best_params=params, best_step=-1,
+                       best_objective=record["objective"], validation=(record,))
+
+
+def validation_fn(problem: TuningProblem, validation_needles: dict[str, Any]) -> Callable:
+    """``validate_fn(params, step)`` for :func:`optimize`: :func:`validate` of the parameters on fixed needles."""
+    def validate_fn(params, step):
+        return validate(problem, params_setup(problem, params, f"step {step}"), validation_needles)
+
+    return validate_fn
+
+
+def held_out_test(problem: TuningProblem, state: TuningState, key: jax.Array, batch: int,
+                  keep_every: int = 0) -> dict[str, Any]:
+    """The untuned scenario and the selected setup on the same ``batch`` test needles, compared paired.
+
+    Returns:
+        dict with ``untuned`` and ``tuned`` (:class:`~jneedle.evaluation.Outcomes`),
+        their ``summary`` dicts, ``comparison`` (:func:`jneedle.evaluation.compare`
+        of tuned against untuned), ``selected`` (the :class:`Setup`) and, with
+        ``keep_every``, the thinned ``trajectories`` of both.
+    """
+    untuned, selected = untuned_setup(problem), selected_setup(problem, state)
+    before, before_trajectories = evaluate(problem, untuned, key, batch, keep_every)
+    after, after_trajectories = evaluate(problem, selected, key, batch, keep_every)
+    return {"untuned": before, "tuned": after, "selected": selected,
+            "summary": {"untuned": _evaluation.summarize(before), "tuned": _evaluation.summarize(after)},
+            "comparison": _evaluation.compare(before, after),
+            "trajectories": {"untuned": before_trajectories, "tuned": after_trajectories}}

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+import jneedle
 from jneedle import checkpoints
 
 SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "tuning", "optimize_gains.py")
@@ -46,7 +47,10 @@ def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
 
 
 def test_bad_flags_exit_2(tmp_path):
-    for flags in (["--steps", "-1"], ["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"]):
+    for flags in (["--steps", "-1"], ["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"], ["--lr", "inf"],
+                  ["--lr", "nan"], ["--clip", "inf"], ["--damping", "inf"], ["--sigma-path", "0"],
+                  ["--estimator", "adjoint"], ["--test-batch", "1"], ["--init", "straight", "--tune", "gains"],
+                  ["--scenario", "planning-x"]):
         result = _run(*flags)
         assert result.returncode == 2, flags
         assert "error" in result.stderr
@@ -66,7 +70,8 @@ def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypat
     assert optimize_gains.choose_out(args, "case") == first + "-2"
 
 
-_TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--eval-batch", "2", "--checkpoint-every", "1", "--no-plots"]
+_TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--val-batch", "2", "--test-batch", "2", "--pairs", "2",
+               "--validate-every", "1", "--checkpoint-every", "1", "--no-plots"]
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +86,7 @@ def reference_run(tmp_path_factory):
 
 def _same_result(out, reference):
     got = json.loads((out / "result.json").read_text())
-    for field in ("parameters", "loss_history", "held_out"):
+    for field in ("parameters", "loss_history", "selection", "test"):
         assert got[field] == reference[field], field
     assert len(got["loss_history"]) == 4
 
@@ -148,12 +153,21 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
 
     params = {"a": jnp.arange(3.0), "b": {"c": jnp.asarray(2.5, jnp.float32)}}
     optimizer = optax.adam(0.1)
+    best = {"a": jnp.arange(3.0) * 0.1, "b": {"c": jnp.asarray(-1.5, jnp.float32)}}
+    validation = ({"step": -1, "objective": 3.0, "feasible": True, "reason": None},
+                  {"step": 5, "objective": float("inf"), "feasible": False, "reason": "out of reach"})
     state = checkpoints.TuningState(step=7, params=params, opt_state=optimizer.init(params),
-                                    history=({"loss": 1.0},))
+                                    history=({"loss": 1.0},), best_params=best, best_step=5, best_objective=2.25,
+                                    validation=validation)
     filename = tmp_path / "c.npz"
     checkpoints.save_checkpoint(filename, state, "run-1")
     loaded = checkpoints.load_checkpoint(filename, params, optimizer.init(params), "run-1")
     assert loaded.step == 7 and loaded.history == ({"loss": 1.0},)
+    assert loaded.best_step == 5 and loaded.best_objective == 2.25
+    assert loaded.validation[0] == validation[0] and loaded.validation[1]["objective"] is None  # strict JSON
+    for a, b in zip(jax_leaves(best), jax_leaves(loaded.best_params)):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
     for a, b in zip(*(jax_leaves(x) for x in ((state.params, state.opt_state), (loaded.params, loaded.opt_state)))):
         assert a.dtype == b.dtype
         np.testing.assert_array_equal(a, b)
@@ -176,20 +190,32 @@ def jax_leaves(tree):
 @pytest.mark.slow
 def test_smoke_run_of_the_default_scenario(tmp_path):
     """What CI promises: the default job end to end (2 steps, 2 needles), every output written."""
-    result = _run("--steps", "2", "--batch", "2", "--eval-batch", "2", "--out", str(tmp_path / "smoke"))
+    result = _run("--steps", "2", "--batch", "2", "--val-batch", "2", "--test-batch", "4", "--pairs", "2",
+                  "--out", str(tmp_path / "smoke"))
     assert result.returncode == 0, result.stderr
-    assert "step    2/2" in result.stdout and "held-out batch of 2" in result.stdout
+    assert "step    2/2" in result.stdout and "held-out test batch of 4 needles" in result.stdout
+    assert "compiling" in result.stdout and "validation untuned" in result.stdout
+    for metric in ("objective", "target_error", "success", "collided", "margin_violated"):
+        assert any(line.strip().startswith(metric) and line.rstrip().endswith(
+            ("improved", "no significant change", "worse")) for line in result.stdout.splitlines()), metric
     files = set(os.listdir(tmp_path / "smoke"))
-    assert {"config.json", "checkpoint.npz", "result.json", "paths.png", "loss.png"} <= files
+    assert {"config.json", "checkpoint.npz", "result.json", "tuned_scenario.json", "paths.png", "loss.png"} <= files
     data = json.loads((tmp_path / "smoke" / "result.json").read_text())
     assert len(data["loss_history"]) == 2
-    for row in ("untuned_paper", "initial", "tuned", "tuned_exact_law"):
-        assert np.isfinite(data["held_out"][row]["rmse"])
-    assert data["scenario"]["name"] == "obstacle"
+    for row in ("untuned", "tuned"):
+        assert np.isfinite(data["test"][row]["rmse_mean"]) and data["test"][row]["needles"] == 4
+    assert data["scenario"]["name"] == "two_obstacles" and data["config"]["estimator"] == "mixed"
+    # never worse than the untuned start on validation, by construction
+    selection = data["selection"]
+    assert selection["validation_objective"]["tuned"] <= selection["validation_objective"]["untuned"]
+    # the tuned scenario file is ready to run: it loads, and its setup is the selected one
+    tuned = jneedle.load_scenario(tmp_path / "smoke" / "tuned_scenario.json")
+    assert float(tuned.scenario.k1) == pytest.approx(data["parameters"]["tuned"]["k1"])
 
 
 _WRITER = r"""
 import sys, numpy as np, jax.numpy as jnp, optax
+import jneedle
 from jneedle import checkpoints
 params = {"big": jnp.arange(2_000_000.0)}
 optimizer = optax.adam(0.1)

@@ -284,11 +284,15 @@ def test_bad_input_raises_clear_error(make, message):
     lambda: paths.Arc(start=[0.0, 1.0, 0.0], tangent=[1.0, 0.2, 0.0], bend=[0.0, 0.3, 1.0], radius=60.0, length=90.0),
     lambda: paths.Helix(start=[0.0, 0.0, 1.0], tangent=[1.0, 0.1, 0.0], normal=[0.0, 0.0, 1.0], curvature=0.02,
                         torsion=-0.05, length=120.0),
+    lambda: paths.Bezier([[0.0, 0, 0], [15.0, 5.0, 0], [40.0, 9.0, 3.0], [60.0, 6.0, 5.0], [80.0, 0.0, 2.0]]),
+    lambda: paths.Bezier([[0.0, 0, 0], [1.0, 2.0, 3.0]]),  # degree 1: second and third derivatives 0
 ])
 def test_closed_form_derivatives_match_nested_autodiff(make):
-    """Line, Arc and Helix override `derivatives` with closed forms; the base class's nested jvp is the reference."""
+    """Line, Arc, Helix and Bezier override `derivatives` with closed forms; the base class's nested jvp is the
+    reference (for a Bezier, that of its de Casteljau point)."""
     path = make()
-    for u in (0.0, 7.3, 33.0):
+    scale = float(path.domain[1]) / 40.0  # parameters inside and beyond the domain
+    for u in (0.0, 7.3 * scale, 33.0 * scale):
         closed = path.derivatives(u, 3)
         reference = paths.Path.derivatives(path, u, 3)
         for order, (a, b) in enumerate(zip(closed, reference)):
@@ -299,7 +303,7 @@ def test_closed_form_derivatives_match_nested_autodiff(make):
     def total(p, method):
         return sum(jnp.sum(jnp.sin(d)) for d in method(p, 11.0, 3))
 
-    closed_grad = jax.grad(lambda p: total(p, type(p).derivatives))(path)
+    closed_grad = jax.grad(lambda p: total(p, type(p).derivatives))(path)  # at u = 11 (beyond a Bezier's domain)
     reference_grad = jax.grad(lambda p: total(p, paths.Path.derivatives))(path)
     for a, b in zip(jax.tree.leaves(closed_grad), jax.tree.leaves(reference_grad)):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-14)

@@ -36,7 +36,7 @@ def test_example_file_is_the_built_in_default():
     assert setup.weights == objectives.LossWeights()
 
 
-@pytest.mark.parametrize("name", ["obstacle", "vessel"])
+@pytest.mark.parametrize("name", ["obstacle", "vessel", "two_obstacles", "line_sphere"])
 def test_round_trip_through_the_schema(name, tmp_path):
     setup = jneedle.load_scenario(f"examples/scenarios/{name}.json")
     data = scenario_file.scenario_to_dict(setup.scenario, setup.uncertainty, setup.weights)
@@ -166,3 +166,34 @@ def test_missing_file_and_invalid_json(tmp_path):
     top.write_text("[1, 2]")
     with pytest.raises(jneedle.ScenarioFileError, match="must be a JSON object"):
         jneedle.load_scenario(top)
+
+
+def test_two_obstacles_file_is_the_built_in_tuning_default():
+    setup = jneedle.load_scenario("examples/scenarios/two_obstacles.json")
+    built_in = scenarios.two_obstacles()
+    assert setup.scenario.num_steps == built_in.num_steps and len(setup.scenario.obstacles) == 2
+    for got, want in zip(setup.scenario.obstacles, built_in.obstacles):
+        np.testing.assert_allclose(got.center, want.center, rtol=1e-15)
+        np.testing.assert_allclose(float(got.radius), float(want.radius))
+    # the second sphere's surface is 1 mm from the arc: inside the 2 mm margin
+    samples = np.asarray(built_in.path.sample(20001))
+    gap = np.min(np.linalg.norm(samples - np.asarray(built_in.obstacles[1].center), axis=1)) - 3.0
+    np.testing.assert_allclose(gap, 1.0, atol=1e-3)
+
+
+def test_a_file_without_a_path_is_a_planning_problem_from_the_straight_start():
+    data = _valid()
+    del data["path"]
+    data["entry"] = [1.0, 0.0, 0.0]
+    data["obstacles"] = []
+    setup = scenario_file.parse_scenario(data, "plan.json")
+    assert not setup.path_given
+    points = np.asarray(setup.scenario.path.control_points)
+    np.testing.assert_allclose(points[0], [1.0, 0, 0])
+    np.testing.assert_allclose(points[-1], data["target"])
+    heading = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    np.testing.assert_allclose(heading, np.asarray(jneedle.tip_direction(setup.scenario.q0)), atol=1e-12)
+    assert scenario_file.parse_scenario(_valid(), "given.json").path_given
+    both = dict(_valid(), entry=[0.0, 0, 0])
+    with pytest.raises(scenario_file.ScenarioFileError, match="`entry`: give either"):
+        scenario_file.parse_scenario(both, "both.json")

@@ -1,0 +1,143 @@
+r"""Seeded generator of feasible path-planning problems for the tuner.
+
+Each problem (:func:`planning_problem`) is a :class:`~jneedle.scenarios.Scenario`
+whose path is the planning start of :func:`jneedle.tuning.straight_bezier` (entry
+along the needle's heading, then straight to the target), with 1 to 3 spheres
+whose surfaces lie within 1 mm of that straight path (some cut it), so the
+start collides or violates the margin, and a **known feasible detour**: a
+Bezier with the same entry, entry tangent and target, within reach of the
+stiffest plant (``(1 - reach_margin) kappa_min``, the tuner's own reach
+constraint, :func:`jneedle.objectives.reach_penalty`), that clears every sphere
+by at least 3 mm. So every problem has a solution the tuner can find, and a
+tuner that fails one has failed, not the problem.
+
+Construction (all draws from ``numpy.random.default_rng(seed)``):
+
+* needle: ``theta0 = 0.3`` rad, ``phi0 = 0``, ``kappa = 0.002`` /mm,
+  ``kappa_hat = 1.1 kappa``, gains (25, 10), the paper's ``v``, ``dt``,
+  ``omega_max``;
+* target at depth 80 mm, at an angle ``gamma`` in [0.1, 0.22] rad from the
+  entry, in a direction ``psi`` in [-60, 60] deg about the needle's heading plane;
+* detour: the straight Bezier's free control points moved by ``A sin(pi k /
+  n)`` (A in [5, 8] mm) along a random unit vector normal to the straight line;
+* spheres: radius in [1.5, 3] mm, centred at depths 30 % to 75 % of the way
+  on the side of the line away from the detour, surface -0.5 to 1 mm from the
+  line.
+
+Draws that break a condition (reach, 3 mm from the detour, obstacles apart,
+entry and target outside) are redrawn, up to a bound; the seed fixes the
+outcome.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from jneedle.obstacles import Sphere
+from jneedle.paths import Bezier
+from jneedle.scenarios import KAPPA, KAPPA_ERROR, OMEGA_MAX, PERIOD, SPEED, Scenario, required_steps, turning_limit
+
+__all__ = ["DETOUR_CLEARANCE", "PlanningProblem", "planning_problem"]
+
+#: The known detour clears every obstacle surface by at least this (mm).
+DETOUR_CLEARANCE = 3.0
+_DEPTH = 80.0
+_THETA0 = 0.3
+_DEGREE = 5
+_REACH_MARGIN = 0.1  # the tuner's default LossWeights.reach_margin
+_KAPPA_SPREAD = 0.1  # the tuner's default Uncertainty.kappa_spread
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanningProblem:
+    """A generated planning problem.
+
+    Attributes:
+        scenario: the scenario; its path is the straight planning start.
+        detour: a feasible :class:`~jneedle.paths.Bezier` (same entry, tangent, target).
+        seed: the seed that made it.
+    """
+
+    scenario: Scenario
+    detour: Bezier
+    seed: int
+
+
+def _clearance(points: np.ndarray, centre: np.ndarray, radius: float) -> float:
+    return float(np.min(np.linalg.norm(points - centre, axis=1)) - radius)
+
+
+def _unit_normal(rng: np.random.Generator, direction: np.ndarray) -> np.ndarray:
+    vector = rng.normal(size=3)
+    vector -= vector @ direction * direction
+    return vector / np.linalg.norm(vector)
+
+
+def planning_problem(seed: int, max_draws: int = 200) -> PlanningProblem:
+    """The planning problem of ``seed`` (see the module docstring).
+
+    Args:
+        seed: any int >= 0; the same seed gives the same problem.
+        max_draws: redraws allowed before giving up.
+
+    Raises:
+        ValueError: a bad seed, or no valid problem within ``max_draws`` (not seen for seeds 0-99).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"planning_problem: `seed` must be an int >= 0, got {seed!r}.")
+    rng = np.random.default_rng(seed)
+    dtype = jnp.result_type(float)
+    q0 = np.array([0.0, 0.0, 0.0, 0.0, _THETA0])
+    heading = np.array([math.cos(_THETA0), math.sin(_THETA0), 0.0])
+    kappa_min = KAPPA * (1 - _KAPPA_SPREAD) * (1 - _REACH_MARGIN)
+    for _ in range(max_draws):
+        gamma, psi = rng.uniform(0.1, 0.22), rng.uniform(-math.pi / 3, math.pi / 3)
+        target = _DEPTH * np.array([1.0, math.tan(gamma) * math.cos(psi), math.tan(gamma) * math.sin(psi)])
+        length = float(np.linalg.norm(target))
+        second = heading * length / _DEGREE
+        straight = np.stack([np.zeros(3), second] + [second + (target - second) * k / (_DEGREE - 1)
+                                                      for k in range(1, _DEGREE)])
+        line = (target - second) / np.linalg.norm(target - second)
+        away = _unit_normal(rng, line)
+        amplitude = rng.uniform(5.0, 8.0)
+        detour = straight.copy()
+        for k in range(2, _DEGREE):
+            detour[k] += amplitude * math.sin(math.pi * (k - 1) / (_DEGREE - 1)) * away
+        detour_path = Bezier(jnp.asarray(detour, dtype))
+        if turning_limit(detour_path, q0, kappa_min) is not None:
+            continue
+        straight_samples = np.asarray(Bezier(jnp.asarray(straight, dtype)).sample(2001))
+        detour_samples = np.asarray(detour_path.sample(2001))
+        spheres = []
+        for _ in range(int(rng.integers(1, 4))):
+            for _ in range(max_draws):
+                fraction = rng.uniform(0.3, 0.75)
+                on_line = straight_samples[int(fraction * (len(straight_samples) - 1))]
+                radius = rng.uniform(1.5, 3.0)
+                side = _unit_normal(rng, line)
+                if side @ away > 0:  # the obstacle sits on the side away from the detour
+                    side = -side
+                centre = on_line + (radius + rng.uniform(-0.5, 1.0)) * side
+                gap = _clearance(straight_samples, centre, radius)
+                if not (gap <= 1.0 and _clearance(detour_samples, centre, radius) >= DETOUR_CLEARANCE):
+                    continue
+                if np.linalg.norm(centre) <= radius + 1.0 or np.linalg.norm(centre - target) <= radius + 1.0:
+                    continue
+                if any(np.linalg.norm(centre - np.asarray(s.center)) < radius + float(s.radius) + 1.0
+                       for s in spheres):
+                    continue
+                spheres.append(Sphere(center=jnp.asarray(centre, dtype), radius=float(radius)))
+                break
+        if not spheres:
+            continue
+        scenario = Scenario(name=f"planning-{seed}", path=Bezier(jnp.asarray(straight, dtype)),
+                            q0=jnp.asarray(q0, dtype), kappa=KAPPA, kappa_hat=(1 + KAPPA_ERROR) * KAPPA, v=SPEED,
+                            dt=PERIOD, omega_max=OMEGA_MAX, k1=25.0, k2=10.0, target=jnp.asarray(target, dtype),
+                            target_depth=_DEPTH, obstacles=tuple(spheres),
+                            num_steps=required_steps(_THETA0, _DEPTH))
+        return PlanningProblem(scenario=scenario.check(), detour=detour_path, seed=seed)
+    raise ValueError(f"planning_problem: no valid problem for seed {seed} in {max_draws} draws.")
