@@ -26,7 +26,13 @@ Three parts (run any subset):
   means test-batch worst clearance >= the margin, >= 99 % of needles within
   0.5 mm of the target, and the path within reach.
 
-Run: ``python benchmarks/tuning.py [estimators] [budget] [planning] [--seeds 5] [--budget 1024]
+* ``seeds`` (not run by default): the tuning script as a user runs it, over
+  ``--seeds`` x ``--precisions`` x scenarios (the acceptance runs of issue 11):
+  per run the selected candidate, validation and test objectives with the
+  verdict, target error, success, the tuned clearance, whether any metric
+  got significantly worse, and whether the returned path is within reach.
+
+Run: ``python benchmarks/tuning.py [estimators] [budget] [planning] [seeds] [--seeds 5] [--budget 1024]
 [--problems 8] [--x64] [--out FILE.json]``. Prints Markdown tables; ``--out`` writes the numbers.
 """
 
@@ -164,6 +170,7 @@ def budget_table(names, budget):
             objective = test["comparison"]["objective"]
             rows.append({"scenario": name, "method": label, "steps": steps, "rollouts": steps * per_step,
                          "trajectory_steps": steps * per_step * problem.scenario.num_steps,
+                         "validations": len(state.validation) - 1,
                          "validation_untuned": state.validation[0]["objective"],
                          "validation_selected": state.best_objective, "selected": test["selected"].label,
                          "test_untuned": objective["before"], "test_tuned": objective["after"],
@@ -198,7 +205,7 @@ def planning_table(problems, x64):
             result = subprocess.run(command, capture_output=True, text=True)
             seconds = time.perf_counter() - started
             if result.returncode != 0:
-                rows.append({"problem": seed, "error": result.stderr.strip().splitlines()[-1], "seconds": seconds})
+                rows.append({"problem": seed, "error": _last_line(result.stderr), "seconds": seconds})
                 continue
             with open(os.path.join(out, "result.json")) as handle:
                 data = json.load(handle)
@@ -221,6 +228,69 @@ def planning_table(problems, x64):
     return rows
 
 
+def seeds_table(names, seeds, precisions, steps):
+    """The tuning script as a user runs it, over seeds x precisions x scenarios; one row per run."""
+    import subprocess
+    import tempfile
+
+    import jax.numpy as jnp
+
+    from jneedle import scenario_file, scenarios
+
+    rows = []
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "tuning", "optimize_gains.py")
+    for name in names:
+        for precision in precisions:
+            for seed in range(seeds):
+                with tempfile.TemporaryDirectory() as folder:
+                    out = os.path.join(folder, "run")
+                    command = [sys.executable, script, "--scenario", name, "--seed", str(seed), "--no-plots",
+                               "--out", out, "--steps", str(steps)] + (["--x64"] if precision == "float64" else [])
+                    started = time.perf_counter()
+                    result = subprocess.run(command, capture_output=True, text=True)
+                    seconds = time.perf_counter() - started
+                    if result.returncode != 0:
+                        rows.append({"scenario": name, "precision": precision, "seed": seed,
+                                     "error": _last_line(result.stderr)})
+                        continue
+                    with open(os.path.join(out, "result.json")) as handle:
+                        data = json.load(handle)
+                    tuned_file = scenario_file.load_scenario(os.path.join(out, "tuned_scenario.json"))
+                test, selection = data["test"], data["selection"]
+                uncertainty = data["scenario"]["uncertainty"]
+                kappa_min = data["scenario"]["needle"]["kappa"] * (1 - uncertainty["kappa_spread"])
+                in_reach = scenarios.turning_limit(tuned_file.scenario.path, jnp.asarray(tuned_file.scenario.q0),
+                                                   kappa_min) is None
+                objective = test["comparison"]["objective"]
+                rows.append({
+                    "scenario": os.path.basename(name), "precision": precision, "seed": seed,
+                    "selected": selection["selected"],
+                    "validation_untuned": selection["validation_objective"]["untuned"],
+                    "validation_tuned": selection["validation_objective"]["tuned"],
+                    "test_objective_untuned": objective["before"], "test_objective_tuned": objective["after"],
+                    "objective_verdict": objective["verdict"],
+                    "target_error_untuned": test["untuned"]["target_error_mean"],
+                    "target_error_tuned": test["tuned"]["target_error_mean"],
+                    "target_verdict": test["comparison"]["target_error"]["verdict"],
+                    "success_untuned": test["untuned"]["success_rate"], "success_tuned": test["tuned"]["success_rate"],
+                    "success_verdict": test["comparison"]["success"]["verdict"],
+                    "clearance_tuned": test["tuned"]["clearance_min"],
+                    "worse_anywhere": any(entry["verdict"] == "worse" for entry in test["comparison"].values()),
+                    "in_reach": in_reach, "seconds": seconds})
+                row = rows[-1]
+                print(f"  {row['scenario']} {precision} seed {seed}: {row['selected']}, objective "
+                      f"{row['test_objective_untuned']:.4g} -> {row['test_objective_tuned']:.4g} "
+                      f"({row['objective_verdict']}), target {row['target_error_untuned']:.4f} -> "
+                      f"{row['target_error_tuned']:.4f}, success {row['success_untuned']:.0%} -> "
+                      f"{row['success_tuned']:.0%}, {seconds:.0f} s", file=sys.stderr, flush=True)
+    return rows
+
+
+def _last_line(text):
+    lines = text.strip().splitlines()
+    return lines[-1] if lines else "(no output)"
+
+
 def _markdown(rows, columns):
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
@@ -235,7 +305,9 @@ def _markdown(rows, columns):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("parts", nargs="*", default=["estimators", "budget", "planning"],
-                        choices=["estimators", "budget", "planning"])
+                        choices=["estimators", "budget", "planning", "seeds"])
+    parser.add_argument("--precisions", default="float32,float64", help="seeds part: comma-separated")
+    parser.add_argument("--steps", type=int, default=40, help="seeds part: optimizer steps per run")
     parser.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated names or files")
     parser.add_argument("--seeds", type=int, default=5, help="estimator draws per scenario")
     parser.add_argument("--budget", type=int, default=1024, help="rollouts per tuning run (budget part)")
@@ -256,7 +328,8 @@ def main(argv=None) -> int:
                                                        "reference_halves_cosine"]), flush=True)
     if "budget" in args.parts:
         results["budget"] = budget_table(names, args.budget)
-        print("\n" + _markdown(results["budget"], ["scenario", "method", "steps", "rollouts", "validation_untuned",
+        print("\n" + _markdown(results["budget"], ["scenario", "method", "steps", "rollouts", "validations",
+                                                   "validation_untuned",
                                                    "validation_selected", "test_untuned", "test_tuned",
                                                    "test_verdict", "success_untuned", "success_tuned",
                                                    "target_error_tuned", "seconds"]), flush=True)
@@ -268,6 +341,13 @@ def main(argv=None) -> int:
                                                      "seconds"]), flush=True)
         solved = sum(row.get("solved", False) for row in results["planning"])
         print(f"\nsolved {solved} of {len(results['planning'])} planning problems", flush=True)
+    if "seeds" in args.parts:
+        results["seeds"] = seeds_table(names, args.seeds, args.precisions.split(","), args.steps)
+        print("\n" + _markdown(results["seeds"], ["scenario", "precision", "seed", "selected", "validation_untuned",
+                                                  "validation_tuned", "test_objective_untuned", "test_objective_tuned",
+                                                  "objective_verdict", "target_error_untuned", "target_error_tuned",
+                                                  "success_untuned", "success_tuned", "clearance_tuned",
+                                                  "worse_anywhere", "in_reach", "seconds"]), flush=True)
     if args.out:
         from jneedle import io
 

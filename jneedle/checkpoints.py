@@ -113,5 +113,14 @@ def load_checkpoint(filename: str | os.PathLike, params_template: Any, opt_state
     return TuningState(step=int(header["step"]), params=params, opt_state=opt_state,
                        history=tuple(header["history"]), best_params=best if header["tracks_best"] else None,
                        best_step=int(header["best_step"]), best_objective=math.inf if objective is None else objective,
-                       validation=tuple(header["validation"]))
+                       validation=tuple(_restore_record(record) for record in header["validation"]))
+
+
+def _restore_record(record: dict) -> dict:
+    """A validation record as it was: strict JSON stored a non-finite objective as null (infeasible: inf)."""
+    restored = dict(record)
+    for name, missing in (("objective", math.inf), ("raw_objective", math.nan)):
+        if name in restored and restored[name] is None:
+            restored[name] = missing
+    return restored
 

@@ -29,7 +29,10 @@ estimated variance of the gradient (trace, in the scaled coordinates
   zeroth-order one's spread (``|g_1 - g_0|^2 > bias_test (v_0 + v_1)``: the
   surrogate is biased or chaotic there), after Suh et al., "Do
   differentiable simulators give better policy gradients?", ICML 2022 (their
-  alpha-order estimator).
+  alpha-order estimator). The weight is estimated from the same samples as
+  the gradients, which biases the combination slightly (~5 % smaller on a
+  toy quadratic-plus-cubic loss); the variances count both noise sources
+  (perturbations and needles) and only the tuned coordinates.
 
 The functions are pure and jit-compatible; estimators are frozen dataclasses
 of static settings (hashable: pass them as static arguments).
@@ -53,16 +56,19 @@ def _scaled_flat(tree: Any, scale: Any) -> tuple[jax.Array, jax.Array]:
     return flat, flat_scale
 
 
+def _variance_of_mean(scaled: jax.Array, axis: int) -> jax.Array:
+    """Variance of the mean along ``axis`` (trace over the other axes); ``inf`` from a single sample."""
+    count = scaled.shape[axis]
+    if count < 2:  # no evidence of the spread: never trust such an estimate more than another
+        return jnp.asarray(jnp.inf, scaled.dtype)
+    return jnp.sum(jnp.var(scaled, axis=axis, ddof=1)) / count
+
+
 def _tree_mean_and_variance(per_sample: Any, scale: Any) -> tuple[Any, jax.Array]:
     """Mean over the leading axis, and the variance of that mean (trace, scaled coordinates)."""
     mean = jax.tree.map(lambda x: jnp.mean(x, axis=0), per_sample)
-    count = jax.tree.leaves(per_sample)[0].shape[0]
-
-    def leaf_variance(x, s):
-        scaled = x * s
-        return jnp.sum(jnp.var(scaled, axis=0, ddof=1 if count > 1 else 0)) / count
-
-    variance = sum(jax.tree.leaves(jax.tree.map(leaf_variance, per_sample, scale)))
+    # Frozen leaves (scale 0) drop out: x * 0.
+    variance = sum(jax.tree.leaves(jax.tree.map(lambda x, s: _variance_of_mean(x * s, 0), per_sample, scale)))
     return mean, variance
 
 
@@ -137,12 +143,15 @@ class ZerothOrder:
         values, aux = jax.vmap(at)(points)  # (2M, B)
         plus, minus = values[: self.num_pairs], values[self.num_pairs:]
         # Common samples: the sample noise cancels in each difference.
-        half_differences = 0.5 * jnp.mean(plus - minus, axis=1)  # (M,)
-        scaled = half_differences[:, None] * noise  # gradients in the scaled coordinates, one per pair
-        safe_scale = jnp.where(flat_scale > 0, flat_scale, 1.0)
-        gradient = jnp.where(flat_scale > 0, jnp.mean(scaled, axis=0) / safe_scale, 0.0)
-        count = self.num_pairs
-        variance = jnp.sum(jnp.var(scaled, axis=0, ddof=1 if count > 1 else 0)) / count
+        half_differences = 0.5 * (plus - minus)  # (M, B)
+        live = flat_scale > 0  # frozen leaves are never perturbed and carry no variance
+        terms = half_differences[:, :, None] * jnp.where(live, noise, 0.0)[:, None, :]  # (M, B, P), scaled coords
+        safe_scale = jnp.where(live, flat_scale, 1.0)
+        gradient = jnp.where(live, jnp.mean(terms, axis=(0, 1)) / safe_scale, 0.0)
+        # Two sources of noise, perturbations and needles (shared by every
+        # pair): the spread over pairs of the needle means, plus the spread
+        # over needles of the pair means.
+        variance = (_variance_of_mean(jnp.mean(terms, axis=1), 0) + _variance_of_mean(jnp.mean(terms, axis=0), 0))
         info = {name: jnp.mean(value) for name, value in aux.items()}
         info.update(value=jnp.mean(values), variance=variance)
         return unravel(gradient), info
@@ -174,14 +183,17 @@ class Mixed:
         g1, s = _scaled_flat(first, scale)
         g0, _ = _scaled_flat(zeroth, scale)
         v1, v0 = first_info["variance"], zeroth_info["variance"]
+        # A non-finite or unmeasured (single-sample, inf variance) pathwise part gets weight 0.
         finite = jnp.all(jnp.isfinite(g1)) & jnp.isfinite(v1)
-        safe_g1 = jnp.where(finite, g1, 0.0)
+        safe_g1, safe_v1 = jnp.where(finite, g1, 0.0), jnp.where(finite, v1, 0.0)
         gap = jnp.sum(((safe_g1 - g0) * s) ** 2)
-        consistent = finite & (gap <= self.bias_test * (v0 + jnp.where(finite, v1, 0.0)))
-        alpha = jnp.where(consistent, v0 / jnp.maximum(v0 + jnp.where(finite, v1, 0.0), 1e-300), 0.0)
+        consistent = finite & (gap <= self.bias_test * (v0 + safe_v1))
+        weight = jnp.where(jnp.isinf(v0), 1.0, v0 / jnp.maximum(v0 + safe_v1, 1e-300))
+        alpha = jnp.where(consistent, weight, 0.0)
         gradient = jax.tree.map(lambda a, b: alpha * jnp.where(finite, a, 0.0) + (1 - alpha) * b, first, zeroth)
         info = dict(zeroth_info)
-        info.update(alpha=alpha, variance=alpha**2 * jnp.where(finite, v1, 0.0) + (1 - alpha) ** 2 * v0,
+        # (as if the two were independent; they share the needles)
+        info.update(alpha=alpha, variance=alpha**2 * safe_v1 + (1 - alpha) ** 2 * v0,
                     surrogate_value=first_info["value"])
         return gradient, info
 

@@ -186,8 +186,10 @@ def compare(before: Outcomes, after: Outcomes, *, level: float = 0.95, seed: int
     """Paired intervals and verdicts of ``after`` against ``before``, for every metric of :data:`BETTER`.
 
     Non-finite values (a needle that went NaN) enter the rates only: such a
-    needle counts as failed; the means of target error and RMSE are then
-    compared on the needles finite in both setups (their count is given).
+    needle counts as failed; the means of target error, RMSE and objective
+    are then compared on the needles finite in both setups (their count is
+    given), and a setup with more non-finite needles than the other is
+    "worse" on that metric whatever the finite ones say.
     """
     if len(before) != len(after):
         raise ValueError(f"compare: the setups ran {len(before)} and {len(after)} needles; pair them on the same "
@@ -198,8 +200,11 @@ def compare(before: Outcomes, after: Outcomes, *, level: float = 0.95, seed: int
         if a is None or b is None:
             continue
         finite = np.isfinite(a) & np.isfinite(b)
+        lost, recovered = int(np.sum(np.isfinite(a) & ~np.isfinite(b))), int(np.sum(~np.isfinite(a) & np.isfinite(b)))
         if finite.sum() < 2:
             continue
         interval = paired_bootstrap(a[finite], b[finite], level=level, seed=seed)
-        result[name] = dict(interval, better=better, needles=int(finite.sum()), verdict=verdict(interval, better))
+        judged = "worse" if lost > recovered else verdict(interval, better)
+        result[name] = dict(interval, better=better, needles=int(finite.sum()), nonfinite_after=lost,
+                            nonfinite_before=recovered, verdict=judged)
     return result

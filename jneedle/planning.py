@@ -18,8 +18,9 @@ Construction (all draws from ``numpy.random.default_rng(seed)``):
   ``omega_max``;
 * target at depth 80 mm, at an angle ``gamma`` in [0.1, 0.22] rad from the
   entry, in a direction ``psi`` in [-60, 60] deg about the needle's heading plane;
-* detour: the straight Bezier's free control points moved by ``A sin(pi k /
-  n)`` (A in [5, 8] mm) along a random unit vector normal to the straight line;
+* detour: the straight Bezier's free control points ``k = 2 .. n - 1`` moved
+  by ``A sin(pi (k - 1) / (n - 1))`` (A in [5, 8] mm) along a random unit
+  vector normal to the straight line;
 * spheres: radius in [1.5, 3] mm, centred at depths 30 % to 75 % of the way
   on the side of the line away from the detour, surface -0.5 to 1 mm from the
   line.

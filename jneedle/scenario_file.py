@@ -273,13 +273,15 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> TuningSetup:
                                         _spread(reader, value) for name, value in spec.items()})
     weight_fields = [f.name for f in dataclasses.fields(objectives.LossWeights)]
     spec = reader.mapping(data.get("weights", {}), "weights", (), tuple(weight_fields))
-    positive = {"softness", "curvature_max"}
+    positive = {"softness", "curvature_max", "clearance_bias", "alignment_softness"}
     weights = objectives.LossWeights(**{
         name: reader.number(value, f"weights.{name}", positive=name in positive)
         for name, value in spec.items()})
     for name, value in spec.items():
         if name not in positive and name != "margin" and value < 0:
             reader.fail(f"weights.{name}", f"must be >= 0, got {value}")
+    if not float(weights.reach_margin) < 1:
+        reader.fail("weights.reach_margin", f"must be in [0, 1) (relative), got {weights.reach_margin}")
     return TuningSetup(scenario=scenario, uncertainty=uncertainty, weights=weights, path_given="path" in data)
 
 

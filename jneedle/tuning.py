@@ -31,7 +31,7 @@ parameters are scored by the objective on a fixed validation batch (the same
 needles for every candidate: common random numbers) and checked for
 feasibility (:func:`infeasibility`: the path within reach of the stiffest
 plant, :meth:`~jneedle.scenarios.Scenario.check`). The untuned scenario (its own
-path and gains) is candidate 0. The run returns the best feasible candidate, so
+path and gains) is the first candidate (``best_step = -1``). The run returns the best feasible candidate, so
 it never ends worse than its start on its own validation objective; before
 and after are then measured on a separate test batch
 (:mod:`jneedle.evaluation`).
@@ -65,6 +65,7 @@ from jneedle.scenarios import Scenario, ScenarioError, turning_limit
 
 __all__ = [
     "TUNE_CHOICES",
+    "NoFeasibleCandidate",
     "Setup",
     "TuningProblem",
     "Uncertainty",
@@ -233,8 +234,10 @@ class TuningProblem:
             steps, 0 for exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
         fixed_path: if not None, the path used whatever ``params["path"]``
             holds (gains-only tuning on the scenario's own path, not a Bezier fit).
-        devices: a tuple of devices to shard batches over (static), see
-            :func:`~jneedle.closed_loop.simulate_batch`; None: one device.
+        devices: a tuple of devices to shard the batched calls over (static: the
+            validation and test batches and :func:`loss_and_metrics`; the
+            estimators vmap :func:`~jneedle.closed_loop.simulate` on one
+            device), see :func:`~jneedle.closed_loop.simulate_batch`; None: one device.
     """
 
     scenario: Scenario
@@ -435,7 +438,7 @@ def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProb
 
 @functools.lru_cache(maxsize=None)
 def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip: float = 10.0):
-    """``chain(clip_by_global_norm, partition(adam(lr_gains) | zero, adam(lr_path) | zero))``.
+    """``apply_if_finite(chain(clip_by_global_norm, partition(adam(lr_gains) | zero, adam(lr_path) | zero)))``.
 
     The same arguments give the same (cached) object, so that the update
     jitted for it is compiled once per process (a resumed run, a test that
@@ -446,20 +449,29 @@ def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip
     gains = optax.adam(lr_gains) if tune in ("gains", "both") else optax.set_to_zero()
     path = optax.adam(lr_path) if tune in ("path", "both") else optax.set_to_zero()
     labels = {"gains": {"log_k1": "gains", "log_k2": "gains"}, "path": "path"}
-    return optax.chain(optax.clip_by_global_norm(clip), optax.partition({"gains": gains, "path": path}, labels))
+    chain = optax.chain(optax.clip_by_global_norm(clip), optax.partition({"gains": gains, "path": path}, labels))
+    # A non-finite gradient (a chaotic surrogate, a NaN needle) skips its step
+    # instead of turning Adam's moments NaN for the rest of the run; the
+    # count of skipped steps is in the metrics (``skipped_steps``).
+    return optax.apply_if_finite(chain, max_consecutive_errors=2**30)
 
 
 @functools.partial(jax.jit, static_argnames=("optimizer", "estimator"))
 def _update(params, opt_state, key, problem, optimizer, estimator):
     needles_key, perturbation_key = jax.random.split(key)
     conditions = sample_conditions(needles_key, problem.scenario, problem.uncertainty, problem.batch)
+    scale = smoothing_scale(problem, params)
     grads, info = estimator.estimate(functools.partial(surrogate_loss, problem=problem),
                                      functools.partial(needle_objective, problem=problem), params, conditions,
-                                     perturbation_key, smoothing_scale(problem, params))
+                                     perturbation_key, scale)
+    # A group that is not tuned must not inflate the global-norm clip.
+    grads = jax.tree.map(lambda g, s: jnp.where(s > 0, g, 0.0), grads, scale)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     new_params = optax.apply_updates(params, updates)
     info = dict(info, loss=info["value"], grad_norm=optax.tree.norm(grads), k1=jnp.exp(params["gains"]["log_k1"]),
                 k2=jnp.exp(params["gains"]["log_k2"]))
+    if hasattr(opt_state, "total_notfinite"):
+        info["skipped_steps"] = opt_state.total_notfinite
     return new_params, opt_state, info
 
 
@@ -602,8 +614,9 @@ def validate(problem: TuningProblem, setup: Setup, conditions: dict[str, Any]) -
     Returns:
         dict with ``objective`` (mean over the needles; ``inf`` when infeasible
         or not finite), ``feasible`` (bool), ``reason`` (None or why not), the
-        mean weighted terms ``w_*``, ``success`` (fraction of needles with
-        status ok or reached end) and ``label``.
+        mean weighted terms ``w_*``, ``completed`` (fraction of needles with
+        status ok or reached end: ran without failing, not yet a success of
+        :mod:`jneedle.evaluation`) and ``label``.
     """
     reason = infeasibility(problem, setup.path)
     result = _objective_batch(problem, setup.path, setup.controller(problem), conditions)
@@ -614,7 +627,7 @@ def validate(problem: TuningProblem, setup: Setup, conditions: dict[str, Any]) -
     summary = {name: float(jnp.mean(value)) for name, value in aux.items() if name.startswith("w_")}
     return dict(summary, label=setup.label, objective=objective if reason is None else math.inf,
                 raw_objective=objective, feasible=reason is None, reason=reason,
-                success=float(jnp.mean(aux["succeeded"])))
+                completed=float(jnp.mean(aux["succeeded"])))
 
 
 def evaluate(problem: TuningProblem, setup: Setup, key: jax.Array, batch: int, keep_every: int = 0
@@ -648,8 +661,25 @@ def step_key(key: jax.Array, step: int) -> jax.Array:
     return jax.random.fold_in(key, step)
 
 
+class NoFeasibleCandidate(ValueError):
+    """Every candidate of a run, the untuned scenario included, was infeasible or not finite."""
+
+
 def selected_setup(problem: TuningProblem, state: TuningState) -> Setup:
-    """The setup :func:`optimize` selected: the untuned scenario (``best_step = -1``) or the best iterate."""
+    """The setup :func:`optimize` selected: the untuned scenario (``best_step = -1``) or the best iterate.
+
+    Without selection (``state.best_params`` None) the last iterate.
+
+    Raises:
+        NoFeasibleCandidate: no candidate was feasible (an out-of-reach
+            untuned path that no step repaired): nothing may be returned.
+    """
+    if state.best_params is None:
+        return params_setup(problem, state.params, f"step {state.step} (last, not validated)")
+    if not math.isfinite(state.best_objective):
+        reasons = sorted({str(record.get("reason")) for record in state.validation if record.get("reason")})
+        raise NoFeasibleCandidate(f"no feasible candidate in {len(state.validation)} validations "
+                                  f"(the untuned scenario included): {'; '.join(reasons)[:400]}")
     if state.best_step < 0:
         return untuned_setup(problem)
     return params_setup(problem, state.best_params, f"step {state.best_step}")

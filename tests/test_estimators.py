@@ -103,3 +103,12 @@ def test_estimator_names_and_bad_settings():
     with pytest.raises(ValueError, match="`num_pairs`"):
         estimators.ZerothOrder(num_pairs=0)
     assert estimators.Mixed().rollouts(8) == 8 + 2 * 8 * 8
+
+
+def test_a_single_sample_has_no_measured_variance_and_is_not_trusted():
+    samples = _samples(1)
+    _, info = estimators.Pathwise().estimate(_loss, None, _PARAMS, samples, jax.random.key(0), _SCALE)
+    assert float(info["variance"]) == float("inf")
+    _, info = estimators.Mixed(estimators.ZerothOrder(num_pairs=8)).estimate(_loss, _loss, _PARAMS, samples,
+                                                                            jax.random.key(0), _SCALE)
+    assert float(info["alpha"]) == 0.0  # the pathwise part, unmeasured, gets no weight

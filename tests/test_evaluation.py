@@ -109,3 +109,17 @@ def test_compare_pairs_every_metric_and_says_worse_when_worse(rng):
     assert comparison["collided"]["verdict"] == "no significant change"
     with pytest.raises(ValueError, match="same needles"):
         evaluation.compare(good, evaluation.batch_outcomes(line, _trajectories(tips_good[:10], [1] * 10), **common))
+
+
+def test_a_setup_that_turns_needles_nan_is_worse_whatever_the_finite_ones_say():
+    line = jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=100.0)
+    common = dict(target=jnp.array([100.0, 0, 0]), obstacles=(), omega_max=10.0, margin=2.0)
+    tips = np.column_stack([np.full(8, 100.0), np.linspace(0.1, 0.4, 8), np.zeros(8)])
+    before = evaluation.batch_outcomes(line, _trajectories(tips, [1] * 8), **common)
+    better_but_nan = tips * [1, 0.5, 1]
+    better_but_nan[3] = np.nan
+    after = evaluation.batch_outcomes(line, _trajectories(better_but_nan, [1, 1, 1, 4, 1, 1, 1, 1]), **common)
+    comparison = evaluation.compare(before, after)
+    assert comparison["target_error"]["verdict"] == "worse"
+    assert comparison["target_error"]["nonfinite_after"] == 1 and comparison["target_error"]["needles"] == 7
+    assert comparison["target_error"]["difference"] < 0  # the finite needles did improve

@@ -164,7 +164,7 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     loaded = checkpoints.load_checkpoint(filename, params, optimizer.init(params), "run-1")
     assert loaded.step == 7 and loaded.history == ({"loss": 1.0},)
     assert loaded.best_step == 5 and loaded.best_objective == 2.25
-    assert loaded.validation[0] == validation[0] and loaded.validation[1]["objective"] is None  # strict JSON
+    assert loaded.validation[0] == validation[0] and loaded.validation[1]["objective"] == float("inf")
     for a, b in zip(jax_leaves(best), jax_leaves(loaded.best_params)):
         assert a.dtype == b.dtype
         np.testing.assert_array_equal(a, b)
@@ -204,7 +204,7 @@ def test_smoke_run_of_the_default_scenario(tmp_path):
     assert len(data["loss_history"]) == 2
     for row in ("untuned", "tuned"):
         assert np.isfinite(data["test"][row]["rmse_mean"]) and data["test"][row]["needles"] == 4
-    assert data["scenario"]["name"] == "two_obstacles" and data["config"]["estimator"] == "mixed"
+    assert data["scenario"]["name"] == "two_obstacles" and data["config"]["estimator"] == "pathwise"
     # never worse than the untuned start on validation, by construction
     selection = data["selection"]
     assert selection["validation_objective"]["tuned"] <= selection["validation_objective"]["untuned"]

@@ -120,6 +120,8 @@ def _mutations():
         ("unreachable depth", assign(900.0, "target_depth"), "`target_depth`: 900 mm is beyond"),
         ("target off the path", assign([140, -5, 0], "target"), "`target`: [140.0, -5.0, 0.0] is 5 mm from the path"),
         ("steps not an integer", assign(10.5, "num_steps"), "`num_steps`: must be an integer"),
+        ("zero clearance bias", assign({"clearance_bias": 0.0}, "weights"), "`weights.clearance_bias`: must be > 0"),
+        ("reach margin of 1", assign({"reach_margin": 1.0}, "weights"), "`weights.reach_margin`: must be in [0, 1)"),
         ("uncertainty spread", assign({"kappa_spread": 1.5}, "uncertainty"), "`uncertainty.kappa_spread`"),
         ("negative weight", assign({"target": -1.0}, "weights"), "`weights.target`: must be >= 0"),
         ("unknown weight", assign({"speed": 1.0}, "weights"), "`weights.speed`: unknown field"),

@@ -153,3 +153,30 @@ def test_straight_init_needs_a_path_to_tune():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         tuning.problem_from_scenario(planning.planning_problem(0).scenario, init="straight")
+
+
+def test_no_feasible_candidate_is_refused_not_returned():
+    """An out-of-reach untuned path that no step repaired: selection has nothing to return, and says why."""
+    scenario = _short_two_obstacles()
+    problem, params = tuning.problem_from_scenario(scenario, batch=2)
+    state = checkpoints.TuningState(step=3, params=params, opt_state=(), best_params=params, best_step=-1,
+                                    best_objective=math.inf,
+                                    validation=({"step": -1, "objective": math.inf, "reason": "out of reach"},))
+    with pytest.raises(tuning.NoFeasibleCandidate, match="out of reach"):
+        tuning.selected_setup(problem, state)
+    # Without selection (no best tracked) the last iterate is the answer, labelled so.
+    unselected = dataclasses.replace(state, best_params=None)
+    assert "not validated" in tuning.selected_setup(problem, unselected).label
+
+
+def test_a_non_finite_gradient_skips_its_step_instead_of_poisoning_adam():
+    optimizer = tuning.make_optimizer("both")
+    params = {"gains": {"log_k1": jnp.asarray(1.0), "log_k2": jnp.asarray(2.0)}, "path": jnp.ones((3, 3))}
+    state = optimizer.init(params)
+    bad = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
+    updates, state = optimizer.update(bad, state, params)
+    assert all(float(jnp.max(jnp.abs(u))) == 0.0 for u in jax.tree.leaves(updates))
+    good = jax.tree.map(jnp.ones_like, params)
+    updates, state = optimizer.update(good, state, params)
+    assert all(np.all(np.isfinite(u)) and float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(updates))
+    assert int(state.total_notfinite) == 1

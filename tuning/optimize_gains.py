@@ -8,7 +8,8 @@ error and rotation effort, over needles with +-10 % plant curvature, 0.1 mm
 entry offsets and 5 mrad heading errors.
 
 Each step estimates the gradient (--estimator: pathwise through a smooth
-surrogate, zeroth-order on the real loop, or mixed). Every --validate-every
+surrogate, the default; zeroth-order on the real loop; mixed) or, with
+--estimator random_search, moves to the best of --pairs random candidates. Every --validate-every
 steps the current setup is scored on a fixed validation batch with the real
 controller (the paper's exact law, hard saturation) and checked for reach;
 the run returns the best feasible candidate, the untuned scenario included,
@@ -21,7 +22,8 @@ selected setup as a ready-to-run scenario file), paths.png and loss.png.
 
 Run: python tuning/optimize_gains.py [--scenario FILE.json|NAME] [--tune both] [--estimator mixed]
      [--steps 40] [--batch 8] [--seed 0] [--x64] [--out DIR] [--resume]
-Exit status: 0 done, 2 bad input (one line on stderr), 130 interrupted (checkpoint saved).
+Exit status: 0 done, 2 bad input (one line on stderr), 3 no feasible candidate (the untuned path is out of
+reach and no step repaired it; result.json says why), 130 interrupted (checkpoint saved).
 """
 
 from __future__ import annotations
@@ -37,8 +39,9 @@ import sys
 import time
 
 DEFAULT_OUT = os.path.join("runs", "tune")
-#: Chosen by the estimator table of benchmarks/tuning.py (README).
-DEFAULT_ESTIMATOR = "mixed"
+#: Chosen by the tables of benchmarks/tuning.py (docs/tuning.md): at equal rollouts pathwise is best or within
+#: 12 % of the best on the three scenarios, and the cheapest per step.
+DEFAULT_ESTIMATOR = "pathwise"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -51,9 +54,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--init", choices=("path", "straight"), default=None,
                         help="start from the scenario's path, or plan from the straight entry-to-target Bezier "
                              "(default: path; straight for a scenario file without a path)")
-    parser.add_argument("--estimator", choices=("pathwise", "zeroth_order", "mixed"), default=DEFAULT_ESTIMATOR,
-                        help="gradient estimator (benchmarks/tuning.py compares them)")
-    parser.add_argument("--pairs", type=int, default=8, help="antithetic pairs of the zeroth-order estimator")
+    parser.add_argument("--estimator", choices=("pathwise", "zeroth_order", "mixed", "random_search"),
+                        default=DEFAULT_ESTIMATOR,
+                        help="gradient estimator, or the derivative-free random search (benchmarks/tuning.py "
+                             "compares them)")
+    parser.add_argument("--pairs", type=int, default=8,
+                        help="antithetic pairs of the zeroth-order estimator; candidates of the random search")
     parser.add_argument("--steps", type=int, default=40, help="optimizer steps")
     parser.add_argument("--batch", type=int, default=8, help="training needles per step")
     parser.add_argument("--val-batch", type=int, default=64, help="validation needles (fixed, for selection)")
@@ -134,7 +140,7 @@ def progress_line(state, metrics, steps, elapsed, per_step) -> str:
     terms = " + ".join(f"{label} {metrics[key]:.3g}" for label, key in _TERMS if key in metrics)
     alpha = f" alpha {metrics['alpha']:.2f}" if "alpha" in metrics else ""
     return (f"step {state.step:4d}/{steps} loss {metrics['loss']:.4g} = {terms} | |grad| {metrics['grad_norm']:.2e}"
-            f"{alpha} | min clearance {metrics['clearance']:.2f} mm rmse {metrics['rmse']:.4f} mm "
+            f"{alpha} | clearance {metrics['clearance']:.2f} mm rmse {metrics['rmse']:.4f} mm "
             f"target err {metrics['target_error']:.4f} mm | k1 {metrics['k1']:.4g} k2 {metrics['k2']:.4g} | "
             f"{elapsed:.0f} s, ETA {eta}")
 
@@ -142,7 +148,7 @@ def progress_line(state, metrics, steps, elapsed, per_step) -> str:
 def validation_line(state, record) -> str:
     where = "untuned" if record["step"] < 0 else f"step {record['step']}"
     if record["feasible"]:
-        status = f"objective {record['objective']:.5g}, success {record['success']:.0%}"
+        status = f"objective {record['objective']:.5g}, completed {record['completed']:.0%}"
     else:
         status = f"infeasible ({record['reason'][:160]})"
     best = "untuned" if state.best_step < 0 else f"step {state.best_step}"
@@ -195,7 +201,8 @@ def main(argv=None) -> int:
             init=args.init, sigma_gains=args.sigma_gains, sigma_path=args.sigma_path)
     except ValueError as error:
         fail(str(error))
-    estimator = estimators.estimator_from_name(args.estimator, args.pairs)
+    estimator = None if args.estimator == "random_search" else estimators.estimator_from_name(args.estimator,
+                                                                                              args.pairs)
     scenario_dict = scenario_file.scenario_to_dict(scenario, uncertainty, weights)
     config = {name: getattr(args, name) for name in (
         "tune", "init", "estimator", "pairs", "batch", "val_batch", "validate_every", "test_batch", "lr", "lr_path",
@@ -206,7 +213,7 @@ def main(argv=None) -> int:
     checkpoint_file = os.path.join(out, "checkpoint.npz")
     if not args.resume:
         io.write_json_atomic(os.path.join(out, "config.json"), {"config": config, "scenario": scenario_dict})
-    per_step_rollouts = estimator.rollouts(args.batch)
+    per_step_rollouts = (args.pairs + 1) * args.batch if estimator is None else estimator.rollouts(args.batch)
     print(f"jneedle tuning: scenario {scenario.name!r}, tune {args.tune} (init {args.init}), estimator "
           f"{args.estimator}, {args.steps} steps x {per_step_rollouts} rollouts x {scenario.num_steps} control "
           f"periods, validation {args.val_batch} needles every {args.validate_every} steps, test "
@@ -226,9 +233,19 @@ def main(argv=None) -> int:
         print(f"resuming from step {state.step}", flush=True)
     else:
         print("validating the untuned scenario (compiling the validation rollout) ...", flush=True)
-        state = tuning.initial_state(problem, params0, optimizer.init(params0), validation_needles)
+        try:
+            state = tuning.initial_state(problem, params0, optimizer.init(params0), validation_needles)
+        except KeyboardInterrupt:
+            # Nothing to resume yet: the folder holds only config.json; say how to start over.
+            print(f"\ninterrupted before the first step; remove {out} (or pass another --out) to start again",
+                  file=sys.stderr)
+            return 130
+        checkpoints.save_checkpoint(checkpoint_file, state, fingerprint)  # resumable from here on
         print(validation_line(state, state.validation[0]), flush=True)
-    update = tuning.make_update(problem, optimizer, estimator)
+    if estimator is None:
+        update = tuning.make_random_search_update(problem, args.pairs)
+    else:
+        update = tuning.make_update(problem, optimizer, estimator)
 
     timing = {"first_step_s": None}
     latest = [state]
@@ -274,7 +291,15 @@ def main(argv=None) -> int:
     train_seconds = time.perf_counter() - train_started
 
     # Held-out test: the same needles for both setups, none used for training or selection.
-    selected = tuning.selected_setup(problem, state)
+    try:
+        selected = tuning.selected_setup(problem, state)
+    except tuning.NoFeasibleCandidate as error:
+        io.write_json_atomic(os.path.join(out, "result.json"), {
+            "units": UNITS, "scenario": scenario_dict, "config": dict(config, steps=args.steps),
+            "selection": {"selected": None, "reason": str(error), "validation": list(state.validation)},
+            "loss_history": list(state.history)})
+        print(f"optimize_gains: {error}; nothing returned (result.json says why)", file=sys.stderr)
+        return 3
     print(f"selected: {selected.label} (validation objective {state.best_objective:.5g}, untuned "
           f"{state.validation[0]['objective']:.5g}); testing both on {args.test_batch} held-out needles ...",
           flush=True)
