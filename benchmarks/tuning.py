@@ -276,6 +276,8 @@ def seeds_table(names, seeds, precisions, steps):
                     "success_verdict": test["comparison"]["success"]["verdict"],
                     "clearance_tuned": test["tuned"]["clearance_min"],
                     "worse_anywhere": any(entry["verdict"] == "worse" for entry in test["comparison"].values()),
+                    "worse_metrics": ",".join(metric for metric, entry in test["comparison"].items()
+                                              if entry["verdict"] == "worse"),
                     "in_reach": in_reach, "seconds": seconds})
                 row = rows[-1]
                 print(f"  {row['scenario']} {precision} seed {seed}: {row['selected']}, objective "
@@ -347,7 +349,7 @@ def main(argv=None) -> int:
                                                   "validation_tuned", "test_objective_untuned", "test_objective_tuned",
                                                   "objective_verdict", "target_error_untuned", "target_error_tuned",
                                                   "success_untuned", "success_tuned", "clearance_tuned",
-                                                  "worse_anywhere", "in_reach", "seconds"]), flush=True)
+                                                  "worse_metrics", "in_reach", "seconds"]), flush=True)
     if args.out:
         from jneedle import io
 
