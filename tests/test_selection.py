@@ -8,11 +8,10 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import jneedle
-from jneedle import checkpoints, estimators, objectives, planning, scenarios, tuning
+from jneedle import checkpoints, objectives, planning, scenarios, tuning
 
 
 def _state(params, objective=math.inf):
