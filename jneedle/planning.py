@@ -41,6 +41,7 @@ import numpy as np
 from jneedle.obstacles import Sphere
 from jneedle.paths import Bezier
 from jneedle.scenarios import KAPPA, KAPPA_ERROR, OMEGA_MAX, PERIOD, SPEED, Scenario, required_steps, turning_limit
+from jneedle.tuning import straight_control_points
 
 __all__ = ["DETOUR_CLEARANCE", "PlanningProblem", "planning_problem"]
 
@@ -93,15 +94,12 @@ def planning_problem(seed: int, max_draws: int = 200) -> PlanningProblem:
     rng = np.random.default_rng(seed)
     dtype = jnp.result_type(float)
     q0 = np.array([0.0, 0.0, 0.0, 0.0, _THETA0])
-    heading = np.array([math.cos(_THETA0), math.sin(_THETA0), 0.0])
     kappa_min = KAPPA * (1 - _KAPPA_SPREAD) * (1 - _REACH_MARGIN)
     for _ in range(max_draws):
         gamma, psi = rng.uniform(0.1, 0.22), rng.uniform(-math.pi / 3, math.pi / 3)
         target = _DEPTH * np.array([1.0, math.tan(gamma) * math.cos(psi), math.tan(gamma) * math.sin(psi)])
-        length = float(np.linalg.norm(target))
-        second = heading * length / _DEGREE
-        straight = np.stack([np.zeros(3), second] + [second + (target - second) * k / (_DEGREE - 1)
-                                                      for k in range(1, _DEGREE)])
+        straight = straight_control_points(q0, target, _DEGREE)
+        second = straight[1]
         line = (target - second) / np.linalg.norm(target - second)
         away = _unit_normal(rng, line)
         amplitude = rng.uniform(5.0, 8.0)

@@ -58,7 +58,6 @@ from jneedle.checkpoints import TuningState
 from jneedle.closed_loop import Trajectory, simulate, simulate_batch
 from jneedle.control import FLController
 from jneedle.estimators import Pathwise
-from jneedle.model import tip_direction
 from jneedle.objectives import LossWeights, loss_terms, weighted_terms
 from jneedle.paths import Bezier, Path
 from jneedle.scenarios import Scenario, ScenarioError, turning_limit
@@ -92,6 +91,7 @@ __all__ = [
     "smoothing_scale",
     "step_key",
     "straight_bezier",
+    "straight_control_points",
     "surrogate_loss",
     "untuned_setup",
     "validate",
@@ -183,6 +183,24 @@ def bezier_from_path(path: Path, degree: int = 5, fix_end: bool = True, num_samp
     return Bezier(jnp.asarray(control, dtype=jnp.result_type(float)))
 
 
+def straight_control_points(q0: Any, target: Any, degree: int = 5) -> np.ndarray:
+    """``(degree + 1, 3)`` control points (float64 NumPy) of :func:`straight_bezier`."""
+    if not (isinstance(degree, int) and degree >= 3):
+        raise ValueError(f"straight_bezier: `degree` must be an int >= 3, got {degree!r}.")
+    q0 = np.asarray(q0, dtype=float)
+    entry, target = q0[:3], np.asarray(target, dtype=float)
+    length = float(np.linalg.norm(target - entry))
+    if not length > 0:
+        raise ValueError("straight_bezier: the target coincides with the entry point.")
+    # Setup code, in float64 NumPy whatever the JAX precision: the tip direction
+    # e = (cos theta, sin theta cos phi, sin theta sin phi) of jneedle.model.tip_direction.
+    phi, theta = q0[3], q0[4]
+    heading = np.array([np.cos(theta), np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi)])
+    second = entry + heading * length / degree
+    rest = [second + (target - second) * k / (degree - 1) for k in range(1, degree)]
+    return np.stack([entry, second, *rest])
+
+
 def straight_bezier(q0: Any, target: Any, degree: int = 5) -> Bezier:
     """The planning start: a Bezier from the entry along the needle's heading, then straight to the target.
 
@@ -192,21 +210,12 @@ def straight_bezier(q0: Any, target: Any, degree: int = 5) -> Bezier:
     last). Obstacles are ignored: reshaping it around them is the tuner's job.
 
     Args:
-        q0: ``(5,)`` the needle's start (mm, rad).
+        q0: ``(5,)`` the needle's start (mm, rad); its dtype is the Bezier's.
         target: ``(3,)`` the target (mm).
         degree: the Bezier's degree (>= 3).
     """
-    if not (isinstance(degree, int) and degree >= 3):
-        raise ValueError(f"straight_bezier: `degree` must be an int >= 3, got {degree!r}.")
     dtype = jnp.asarray(q0).dtype
-    q0 = np.asarray(q0, dtype=float)
-    entry, target = q0[:3], np.asarray(target, dtype=float)
-    length = float(np.linalg.norm(target - entry))
-    if not length > 0:
-        raise ValueError("straight_bezier: the target coincides with the entry point.")
-    second = entry + np.asarray(tip_direction(jnp.asarray(q0)), dtype=float) * length / degree
-    rest = [second + (target - second) * k / (degree - 1) for k in range(1, degree)]
-    return Bezier(jnp.asarray(np.stack([entry, second, *rest]), dtype=dtype))
+    return Bezier(jnp.asarray(straight_control_points(q0, target, degree), dtype=dtype))
 
 
 @pytree_dataclass
@@ -356,12 +365,16 @@ def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Path:
     return Bezier(jnp.concatenate([problem.head, params["path"], problem.tail], axis=0))
 
 
+def _gains(params: dict[str, Any]) -> dict[str, jax.Array]:
+    """``k1`` (1/mm^2) and ``k2`` (1/mm) of a parameter pytree."""
+    return {"k1": jnp.exp(params["gains"]["log_k1"]), "k2": jnp.exp(params["gains"]["log_k2"])}
+
+
 def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, saturation: str = "smooth",
                            lie_derivatives: str = "closed_form", damping: Any = None) -> FLController:
     """The :class:`~jneedle.control.FLController` of the current gains (default: the surrogate's)."""
     scenario = problem.scenario
-    return FLController(k1=jnp.exp(params["gains"]["log_k1"]), k2=jnp.exp(params["gains"]["log_k2"]),
-                        kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max,
+    return FLController(**_gains(params), kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max,
                         damping=problem.damping if damping is None else damping,
                         saturation=saturation, lie_derivatives=lie_derivatives)
 
@@ -468,8 +481,7 @@ def _update(params, opt_state, key, problem, optimizer, estimator):
     grads = jax.tree.map(lambda g, s: jnp.where(s > 0, g, 0.0), grads, scale)
     updates, opt_state = optimizer.update(grads, opt_state, params)
     new_params = optax.apply_updates(params, updates)
-    info = dict(info, loss=info["value"], grad_norm=optax.tree.norm(grads), k1=jnp.exp(params["gains"]["log_k1"]),
-                k2=jnp.exp(params["gains"]["log_k2"]))
+    info = dict(info, loss=info["value"], grad_norm=optax.tree.norm(grads), **_gains(params))
     if hasattr(opt_state, "total_notfinite"):
         info["skipped_steps"] = opt_state.total_notfinite
     return new_params, opt_state, info
@@ -507,7 +519,7 @@ def _random_search_update(params, opt_state, key, problem, population):
     best = jnp.argmin(jnp.where(jnp.isfinite(means), means, jnp.inf))
     info = {name: jnp.mean(value[0]) for name, value in aux.items()}
     info.update(loss=means[0], value=means[0], grad_norm=jnp.linalg.norm((points[best] - flat) / jnp.where(
-        scale > 0, scale, 1.0)), k1=jnp.exp(params["gains"]["log_k1"]), k2=jnp.exp(params["gains"]["log_k2"]))
+        scale > 0, scale, 1.0)), **_gains(params))
     return unravel(points[best]), opt_state, info
 
 
@@ -567,8 +579,8 @@ class Setup:
     label: str = ""
 
     def controller(self, problem: TuningProblem) -> FLController:
-        scenario = problem.scenario
-        return FLController(k1=self.k1, k2=self.k2, kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max)
+        """The deployed controller with these gains: the scenario's, exact law and hard saturation."""
+        return problem.scenario.controller(k1=self.k1, k2=self.k2)
 
 
 def untuned_setup(problem: TuningProblem) -> Setup:
@@ -579,8 +591,8 @@ def untuned_setup(problem: TuningProblem) -> Setup:
 
 def params_setup(problem: TuningProblem, params: dict[str, Any], label: str = "") -> Setup:
     """The :class:`Setup` of a parameter pytree."""
-    return Setup(path_from_params(problem, params), float(jnp.exp(params["gains"]["log_k1"])),
-                 float(jnp.exp(params["gains"]["log_k2"])), label)
+    gains = _gains(params)
+    return Setup(path_from_params(problem, params), float(gains["k1"]), float(gains["k2"]), label)
 
 
 def infeasibility(problem: TuningProblem, path: Path) -> str | None:
