@@ -17,7 +17,7 @@ Each term is a pure function of a :class:`~jneedle.closed_loop.Trajectory`
   mm, for any number of rows (tested with 20,000);
 * reach: the needle's angle to the insertion axis at depth ``x`` is
   ``asin(sin theta0 + kappa (x - x0))`` whatever the rotation does (the
-  invariant ``sin(theta) - kappa x``, docs/equations.md sec. 1): a path whose
+  invariant ``sin(theta) - kappa x`` of eq. 1-6, :mod:`jneedle.model`): a path whose
   tangent is steeper cannot be followed. :func:`reach_penalty` is the mean over
   the path of ``(relu(path angle - allowed angle) / 0.1 rad)^2``, exactly 0 on a
   reachable path, with the allowed angle that of the stiffest plant
@@ -191,8 +191,8 @@ def reach_penalty(path: Path, start: ArrayLike, kappa_min: ArrayLike, margin: Ar
     ``alpha`` is the angle between the path tangent and the insertion axis x;
     ``beta = asin(sin theta0 + (1 - margin) kappa_min (x - x0))`` the largest
     angle a plant of the stiffest curvature ``kappa_min`` (less a relative
-    ``margin``) can have at the path point's depth ``x`` (docs/equations.md
-    sec. 1: ``sin(theta) - kappa x`` is constant). Exactly 0 on a reachable
+    ``margin``) can have at the path point's depth ``x`` (``sin(theta) -
+    kappa x`` is constant along the model of :mod:`jneedle.model`, eq. 1-6). Exactly 0 on a reachable
     path, smooth (C1) across the boundary. :func:`jneedle.scenarios.turning_limit`
     is the exact check.
 
