@@ -1,6 +1,5 @@
 """Scenario files: the schema round-trips, and every bad file is rejected with one line naming the field."""
 
-import copy
 import json
 import math
 
@@ -101,15 +100,18 @@ def _mutations():
         ("bool as number", assign(True, "needle", "k1"), "`needle.k1`: must be a number"),
         ("NaN kappa", assign(float("nan"), "needle", "kappa"), "`needle.kappa`: must be finite"),
         ("inf gain", assign(float("inf"), "needle", "k1"), "`needle.k1`: must be finite"),
-        ("NaN in a vector", assign([0, float("nan"), 0], "path", "start"), "`path.start`: must be finite"),
+        ("NaN in a vector", assign([0, float("nan"), 0], "path", "start"), "`path.start[1]`: must be finite"),
         ("inf obstacle centre", assign([70, 0, float("inf")], "obstacles", 0, "center"),
-         "`obstacles[0].center`: must be finite"),
-        ("negative radius", assign(-5.0, "obstacles", 0, "radius"), "`obstacles[0].radius`: must be > 0"),
-        ("negative path radius", assign(-130.0, "path", "radius"), "`path.radius`: must be > 0"),
-        ("zero kappa", assign(0.0, "needle", "kappa"), "`needle.kappa`: must be > 0"),
-        ("negative speed", assign(-1.0, "needle", "v"), "`needle.v`: must be > 0"),
-        ("zero dt", assign(0.0, "needle", "dt"), "`needle.dt`: must be > 0"),
-        ("zero omega_max", assign(0.0, "needle", "omega_max"), "`needle.omega_max`: must be > 0"),
+         "`obstacles[0].center[2]`: must be finite"),
+        ("negative radius", assign(-5.0, "obstacles", 0, "radius"),
+         "`obstacles[0].radius`: must be in [1e-3, 1e4] (mm), got -5.0"),
+        ("negative path radius", assign(-130.0, "path", "radius"),
+         "`path.radius`: must be in [1e-3, 1e6] (mm), got -130.0"),
+        ("zero kappa", assign(0.0, "needle", "kappa"), "`needle.kappa`: must be in [1e-6, 1] (1/mm), got 0.0"),
+        ("negative speed", assign(-1.0, "needle", "v"), "`needle.v`: must be in [1e-3, 1000] (mm/s), got -1.0"),
+        ("zero dt", assign(0.0, "needle", "dt"), "`needle.dt`: must be in [1e-5, 1] (s), got 0.0"),
+        ("zero omega_max", assign(0.0, "needle", "omega_max"),
+         "`needle.omega_max`: must be in [1e-3, 1e4] (rad/s), got 0.0"),
         ("theta0 zero", assign(0.0, "needle", "theta0"), "`needle.theta0`: must be in (0, pi/2)"),
         ("wrong vector shape", assign([1, 0], "path", "tangent"), "`path.tangent`: must have shape (3,)"),
         ("zero vector", assign([0, 0, 0], "path", "tangent"), "`path.tangent`: must be a nonzero vector"),
@@ -120,12 +122,13 @@ def _mutations():
         ("unreachable depth", assign(900.0, "target_depth"), "`target_depth`: 900 mm is beyond"),
         ("target off the path", assign([140, -5, 0], "target"), "`target`: [140.0, -5.0, 0.0] is 5 mm from the path"),
         ("steps not an integer", assign(10.5, "num_steps"), "`num_steps`: must be an integer"),
-        ("zero clearance bias", assign({"clearance_bias": 0.0}, "weights"), "`weights.clearance_bias`: must be > 0"),
+        ("zero clearance bias", assign({"clearance_bias": 0.0}, "weights"),
+         "`weights.clearance_bias`: must be in [1e-6, 100] (mm), got 0.0"),
         ("reach margin of 1", assign({"reach_margin": 1.0}, "weights"), "`weights.reach_margin`: must be in [0, 1)"),
         ("uncertainty spread", assign({"kappa_spread": 1.5}, "uncertainty"), "`uncertainty.kappa_spread`"),
-        ("negative weight", assign({"target": -1.0}, "weights"), "`weights.target`: must be >= 0"),
+        ("negative weight", assign({"target": -1.0}, "weights"), "`weights.target`: must be in [0, 1e6], got -1.0"),
         ("unknown weight", assign({"speed": 1.0}, "weights"), "`weights.speed`: unknown field"),
-        ("obstacles not a list", assign({"type": "sphere"}, "obstacles"), "`obstacles`: must be a JSON list"),
+        ("obstacles not a list", assign({"type": "sphere"}, "obstacles"), "`obstacles`: must be a JSON array"),
     ]
 
 
