@@ -18,12 +18,12 @@ def is_concrete(x: Any) -> bool:
     """True for Python numbers and concrete (non-traced) NumPy/JAX arrays."""
     if isinstance(x, jax.core.Tracer):
         return False
-    return isinstance(x, (int, float, np.ndarray, np.generic, jax.Array, list, tuple))
+    return isinstance(x, (int, float, complex, np.ndarray, np.generic, jax.Array, list, tuple))
 
 
 def is_array_like(x: Any) -> bool:
     """True for anything that can stand as an array leaf (tracers included)."""
-    return isinstance(x, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, list, tuple))
+    return isinstance(x, (jax.core.Tracer, jax.Array, np.ndarray, np.generic, int, float, complex, list, tuple))
 
 
 def short(value: Any) -> str:
@@ -40,6 +40,7 @@ def check_positive(name: str, x: Any, owner: str, unit: str = "") -> None:
     """Raises ``ValueError`` unless every entry of a concrete ``x`` is finite and > 0."""
     if not is_concrete(x):
         return
+    check_real(name, x, owner)
     array = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(array) & (array > 0)):
         unit = f" ({unit})" if unit else ""
@@ -47,12 +48,59 @@ def check_positive(name: str, x: Any, owner: str, unit: str = "") -> None:
 
 
 def check_finite(name: str, x: Any, owner: str) -> None:
-    """Raises ``ValueError`` unless every entry of a concrete ``x`` is finite."""
+    """Raises ``ValueError`` unless every entry of a concrete ``x`` is real and finite."""
     if not is_concrete(x):
         return
+    check_real(name, x, owner)
     array = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{owner}: `{name}` must be finite, got {short(array)}.")
+
+
+def check_real(name: str, x: Any, owner: str) -> None:
+    """Raises ``ValueError`` for a concrete complex ``x`` (a cast to float would drop its imaginary part)."""
+    if is_concrete(x) and np.iscomplexobj(np.asarray(x)):
+        raise ValueError(f"{owner}: `{name}` must be real, got the complex value {short(x)}.")
+
+
+#: The least precision a rollout accepts: float16/bfloat16 positions stall
+#: (1 mm at 1e3 mm is below their resolution of a 1e-2 mm step).
+MIN_FLOAT_BITS = 32
+
+
+def check_precision(name: str, dtype: Any, owner: str) -> None:
+    """Raises ``ValueError`` for a floating dtype narrower than float32."""
+    dtype = np.dtype(dtype)
+    if dtype.kind == "V" or dtype.itemsize * 8 < MIN_FLOAT_BITS:
+        raise ValueError(f"{owner}: `{name}` has dtype {dtype.name}; jneedle computes in float32 or float64 "
+                         f"(a step of ~1e-2 mm is below the resolution of {dtype.name} at the depths of a needle); "
+                         f"cast it with .astype(jnp.float32).")
+
+
+def check_fits(name: str, x: Any, dtype: Any, owner: str, allow_inf: bool = False) -> None:
+    """Raises ``ValueError`` unless a concrete real ``x`` stays finite (not NaN) once cast to ``dtype``.
+
+    A value finite in float64 can overflow float32 (``k1 = 1e300``, a length of
+    1e40 mm) and would run as ``inf``; ``allow_inf`` accepts an infinity given
+    as such (a target depth of ``inf``: no depth stop), never a NaN.
+    """
+    if not is_concrete(x):
+        return
+    check_real(name, x, owner)
+    array = np.asarray(x)
+    if not np.issubdtype(array.dtype, np.floating):
+        array = array.astype(float)
+    if np.any(np.isnan(array)):
+        raise ValueError(f"{owner}: `{name}` must not be NaN, got {short(array)}.")
+    infinite = np.isinf(array)
+    if np.any(infinite) and not allow_inf:
+        raise ValueError(f"{owner}: `{name}` must be finite, got {short(array)}.")
+    with np.errstate(over="ignore"):
+        cast = array.astype(np.dtype(dtype))
+    if np.any(np.isinf(cast) & ~infinite):
+        limit = float(np.finfo(np.dtype(dtype)).max)
+        raise ValueError(f"{owner}: `{name}` = {short(array)} overflows {np.dtype(dtype).name} (largest "
+                         f"{limit:.3g}); use float64 (jax_enable_x64) or rescale.")
 
 
 def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
@@ -65,5 +113,9 @@ def check_nonzero_vector(name: str, x: Any, owner: str) -> None:
 
 
 def is_count(x: Any, minimum: int) -> bool:
-    """True for a Python ``int`` (not ``bool``) that is at least ``minimum``."""
-    return isinstance(x, int) and not isinstance(x, bool) and x >= minimum
+    """True for an integer (Python ``int`` or NumPy integer scalar, not ``bool``) that is at least ``minimum``.
+
+    Callers convert with ``int(x)`` where the value is static (a jit cache key).
+    """
+    integral = isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+    return integral and int(x) >= minimum

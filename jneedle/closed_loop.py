@@ -10,12 +10,19 @@ Each control period of length ``dt`` (paper sec. V):
    :func:`jneedle.frenet.project`) and computes the FL command (eq. 16-17)
    with :func:`jneedle.control.fl_omega`;
 3. the plant, with the true curvature ``kappa``, advances by the exact
-   zero-order-hold step :func:`jneedle.model.step`.
+   zero-order-hold step :func:`jneedle.model.step`, accumulated with Kahan's
+   compensated sum (:func:`jneedle.model.compensated_step`) so that float32
+   does not drift over long runs.
 
 A trajectory stops advancing (``active`` becomes False; the state freezes)
 when the tip passes the end of the path (the projection is clamped at the end
 and the tip lies beyond its normal plane), when ``x >= target_depth``, or on a
-failure; each trajectory carries a :class:`Status`. Row ``k`` of every output
+failure; each trajectory carries a :class:`Status`. Failures are judged on what
+the controller sees (a non-finite command, its tip outside the tube, the law's
+singularity) *and* on the true tip (outside the tube, or turned more than 90
+degrees from the path's tangent), since the estimate ``theta_hat`` can be
+wrong. A NaN anywhere (an imaging dropout, a NaN path leaf under ``jit``)
+makes the command NaN and the status ``nonfinite``; it is never absorbed. Row ``k`` of every output
 is the state at time ``k dt`` and the command computed from it; rows after a
 stop repeat the final state with ``active = False`` and ``omega = 0``.
 
@@ -42,7 +49,7 @@ from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.control import MIN_ALIGNMENT, MIN_TUBE, FLController, fl_omega
 from jneedle.frenet import _check_path, frame_from_geometry, project
-from jneedle.model import step
+from jneedle.model import compensated_step, tip_direction
 from jneedle.numerics import cast_floating
 from jneedle.paths import Path
 
@@ -63,6 +70,8 @@ class Status(enum.IntEnum):
     left_tube = 2  #: left the valid tube |dn| < 1/c of the path transform
     singular_controller = 3  #: tip direction (nearly) perpendicular to the path
     nonfinite = 4  #: a non-finite command or state
+    tip_left_tube = 5  #: the true tip left the tube while the controller's view of it had not
+    tip_turned_back = 6  #: the true tip turned more than 90 degrees away from the path's tangent
 
     @property
     def message(self) -> str:
@@ -137,13 +146,10 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
     _, u_max = path.domain
     noisy = position_noise is not None
-    if not noisy:
-        position_noise = jnp.zeros((num_steps + 1, 3), dtype)
-    u_start = project(path, q0[:3] + position_noise[0])
+    u_start = project(path, (q0[:3] + position_noise[0]) if noisy else q0[:3])
 
-    def body(carry, inputs):
-        q, u_guess, done, status = carry
-        k, noise = inputs
+    def body(carry, noise):
+        q, compensation, u_guess, done, status, k = carry
         if truncate:
             # Truncated backpropagation: every `truncate` steps the carried
             # state stops the gradient (values unchanged), so gradients only
@@ -151,8 +157,10 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             cut = (k > 0) & (jnp.remainder(k, truncate) == 0)
             q = jnp.where(cut, jax.lax.stop_gradient(q), q)
             u_guess = jnp.where(cut, jax.lax.stop_gradient(u_guess), u_guess)
-        imaged = q[:3] + noise
-        q_hat = jnp.concatenate([imaged, jnp.stack([q[3], theta0_hat + controller.kappa_hat * v * k * dt])])
+        # The step index is an integer: a float32 counter stops counting at 2**24 steps.
+        elapsed = k.astype(dtype) * dt
+        imaged = q[:3] + noise if noisy else q[:3]
+        q_hat = jnp.concatenate([imaged, jnp.stack([q[3], theta0_hat + controller.kappa_hat * v * elapsed])])
         u = project(path, imaged, u_guess, newton_steps=controller.newton_steps)
         command = fl_omega(path, q_hat, u, controller, v)
         chained = command.chained
@@ -160,31 +168,40 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         geometry = chained.geometry
         path_frame = frame_from_geometry(geometry)
         offset = q_hat[:3] - geometry.point
+        # The true tip against the path: its distance, its tube coordinate
+        # B = 1 - d.K and its alignment e.t with the path's tangent. Without
+        # noise the controller's closest point is the true one; with noise it
+        # is projected again (warm-started from the imaged one).
         if noisy:
             true_u = project(path, q[:3], u, newton_steps=controller.newton_steps)
-            distance = jnp.linalg.norm(q[:3] - path.point(true_u))
+            true_geometry = path.geometry(true_u)
+            true_offset = q[:3] - true_geometry.point
+            distance = jnp.linalg.norm(true_offset)
+            true_tube = 1 - jnp.dot(true_offset, true_geometry.curvature_vector)
         else:
-            distance = chained.distance
+            true_geometry, distance, true_tube = geometry, chained.distance, chained.tube
+        true_alignment = jnp.dot(tip_direction(q), true_geometry.tangent)
 
-        # Why this row is the last one, first reason wins.
+        # Why this row is the last one, first reason wins: what the controller
+        # sees, then what the true tip does (the estimate can be wrong).
         reached = ((u >= u_max) & (chained.along > 0)) | (q[0] >= target_depth)
-        failure = jnp.where(
-            ~jnp.isfinite(command.omega),
-            Status.nonfinite,
-            jnp.where(chained.tube <= MIN_TUBE, Status.left_tube,
-                      jnp.where(chained.alignment <= MIN_ALIGNMENT, Status.singular_controller, Status.ok)),
-        )
+        failure = jnp.select(
+            [~jnp.isfinite(command.omega), chained.tube <= MIN_TUBE, chained.alignment <= MIN_ALIGNMENT,
+             ~(true_tube > MIN_TUBE), ~(true_alignment > 0)],
+            [Status.nonfinite, Status.left_tube, Status.singular_controller, Status.tip_left_tube,
+             Status.tip_turned_back], Status.ok)
         reason = jnp.where(failure != Status.ok, failure, jnp.where(reached, Status.reached_end, Status.ok))
         stop = done | (reason != Status.ok) | (k >= num_steps)
         omega = jnp.where(stop, 0.0, jnp.where(jnp.isfinite(command.omega), command.omega, 0.0))
-        q_next = step(q, v, omega, kappa, dt)
+        q_next, compensation_next = compensated_step(q, compensation, v, omega, kappa, dt)
         bad_next = ~jnp.all(jnp.isfinite(q_next))
         new_status = jnp.where(done, status, jnp.where(reason != Status.ok, reason,
                                                        jnp.where(bad_next & ~stop, Status.nonfinite, status)))
         frozen = stop | bad_next
-        carry = (jnp.where(frozen, q, q_next), jnp.where(frozen, u_guess, u), done | frozen, new_status)
+        carry = (jnp.where(frozen, q, q_next), jnp.where(frozen, compensation, compensation_next),
+                 jnp.where(frozen, u_guess, u), done | frozen, new_status, k + 1)
         row = dict(
-            time=k * dt,
+            time=elapsed,
             state=q,
             state_estimate=q_hat,
             omega=omega,
@@ -206,32 +223,43 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
 
     if checkpoint:
         body = jax.checkpoint(body)
-    init = (q0, u_start, jnp.asarray(False), jnp.asarray(Status.ok, jnp.int32))
+    init = (q0, jnp.zeros_like(q0), u_start, jnp.asarray(False), jnp.asarray(Status.ok, jnp.int32),
+            jnp.asarray(0, _step_index_dtype()))
     # Rows are saved every `save_every` steps, at k = 0, se, ..., M with M the
     # multiple of se at or above num_steps; steps past num_steps are frozen
     # no-ops, so the last row holds the final state. Between saved rows an
     # inner scan keeps only the carry, and XLA drops the unused row fields.
+    # The step index lives in the carry and the noise (if any) is the only
+    # scanned input, so memory is bounded by the saved rows, not num_steps.
     chunks = -(-num_steps // save_every)
     total = chunks * save_every
-    steps = jnp.arange(total + 1, dtype=dtype)
-    noise = jnp.concatenate([position_noise, jnp.zeros((total - num_steps, 3), dtype)])
+    noise = None
+    if noisy:
+        noise = jnp.concatenate([position_noise, jnp.zeros((total - num_steps, 3), dtype)])
     if save_every == 1:
-        (_, _, _, status), rows = jax.lax.scan(body, init, (steps, noise))
+        carry, rows = jax.lax.scan(body, init, noise, length=total + 1)
+        status = carry[4]
     else:
-        def chunk(carry, inputs):
-            chunk_steps, chunk_noise = inputs
-            carry, row = body(carry, (chunk_steps[0], chunk_noise[0]))
-            carry, _ = jax.lax.scan(lambda c, x: (body(c, x)[0], None), carry, (chunk_steps[1:], chunk_noise[1:]))
+        def chunk(carry, chunk_noise):
+            carry, row = body(carry, None if chunk_noise is None else chunk_noise[0])
+            carry, _ = jax.lax.scan(lambda c, x: (body(c, x)[0], None), carry,
+                                    None if chunk_noise is None else chunk_noise[1:], length=save_every - 1)
             return carry, row
 
-        carry, rows = jax.lax.scan(chunk, init, (steps[:-1].reshape(chunks, save_every),
-                                                 noise[:-1].reshape(chunks, save_every, 3)))
-        (_, _, _, status), last = body(carry, (steps[-1], noise[-1]))
+        carry, rows = jax.lax.scan(chunk, init, None if noise is None else noise[:-1].reshape(chunks, save_every, 3),
+                                   length=chunks)
+        carry, last = body(carry, None if noise is None else noise[-1])
+        status = carry[4]
         rows = jax.tree.map(lambda rows, last: jnp.concatenate([rows, last[None]]), rows, last)
     # Arc lengths after the loop, vectorized: a Bezier's needs a quadrature,
     # and nothing inside the loop depends on it.
     rows["s"] = jax.vmap(path.arc_length)(rows["u"])
     return Trajectory(status=status, **rows)
+
+
+def _step_index_dtype():
+    """The step counter's dtype: int64 under x64, else int32 (num_steps is capped to fit it)."""
+    return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
 
 
 _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate", "save_every"))
@@ -307,6 +335,44 @@ def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
     _validate.check_positive("dt", dt, owner, "s")
     if not _validate.is_count(num_steps, 1):
         raise ValueError(f"{owner}: `num_steps` must be an int >= 1, got {num_steps!r}.")
+    if num_steps > MAX_STEPS:
+        raise ValueError(f"{owner}: `num_steps` = {num_steps} is more than the step counter holds "
+                         f"({MAX_STEPS}); split the run.")
+    return int(num_steps)
+
+
+def _named_leaves(name: str, tree: Any) -> list[tuple[str, Any]]:
+    """``[("controller.k1", leaf), ...]``: each leaf of ``tree`` named by its path, for error messages."""
+    return [(name + jax.tree_util.keystr(key), leaf) for key, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def _check_numbers(owner, q0, path, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, batched):
+    """Refuses complex values, NaN, values that overflow the state's dtype and a target depth at or behind the start.
+
+    Runs before the cast to the state's dtype, on concrete values only; for
+    one needle (``batched`` False) every scalar input must be a scalar.
+    """
+    named = [("kappa", kappa), ("v", v), ("dt", dt), ("theta0_hat", theta0_hat)]
+    named += _named_leaves("controller", controller)
+    if not batched:
+        for name, value in named + [("target_depth", target_depth)]:
+            if jnp.ndim(value) != 0:
+                raise ValueError(f"{owner}: `{name}` must be a scalar for one needle, got shape {jnp.shape(value)}; "
+                                 f"use simulate_batch (or jax.vmap) for a batch.")
+    if position_noise is not None:
+        named.append(("position_noise", position_noise))
+    for name, value in named + _named_leaves("path", path):
+        _validate.check_fits(name, value, q0.dtype, owner)
+    _validate.check_fits("target_depth", target_depth, q0.dtype, owner, allow_inf=True)
+    if _validate.is_concrete(target_depth) and _validate.is_concrete(q0):
+        start = np.atleast_1d(np.asarray(q0, dtype=float)[..., 0])
+        depth = np.broadcast_to(np.asarray(target_depth, dtype=float), start.shape)
+        behind = np.nonzero(depth <= start)[0]
+        if behind.size:
+            i = int(behind[0])
+            row = f" (row {i})" if batched else ""
+            raise ValueError(f"{owner}: `target_depth`{row} = {depth[i]:g} mm is at or behind the start "
+                             f"x = {start[i]:g} mm; it must be beyond it (inf: no depth stop).")
 
 
 #: Chunk size of ``simulate_batch(chunk_size="auto")`` on CPU. Measured on 2
@@ -314,6 +380,9 @@ def _check_inputs(path, controller, kappa, v, dt, num_steps, owner):
 #: trajectory-steps/s, one of 2048 or 16384 at 1.2e6 (its working set leaves
 #: the 1 MB L2 cache); 16384 in chunks of 256-1024 at 2.0e6.
 AUTO_CHUNK_SIZE = 1024
+
+#: The most control periods of one rollout: the step counter is an int32 without x64.
+MAX_STEPS = 2**31 - 2
 
 #: A start more than this far (mm) behind the plane normal to the path at its
 #: start is refused: the controller would see an error it cannot steer out of.
@@ -389,8 +458,10 @@ def _prepare(q0, owner, batched):
     expected = "(B, 5)" if batched else "(5,)"
     if q0.shape[-1:] != (5,) or q0.ndim != (2 if batched else 1):
         raise ValueError(f"{owner}: `q0` must have shape {expected} = (x, y, z, phi, theta), got shape {q0.shape}.")
+    _validate.check_real("q0", q0, owner)
     if not jnp.issubdtype(q0.dtype, jnp.floating):
         q0 = q0.astype(jnp.result_type(float))
+    _validate.check_precision("q0", q0.dtype, owner)
     _validate.check_finite("q0", q0, owner)
     return q0
 
@@ -458,7 +529,10 @@ def simulate(
         'reached_end'
     """
     q0 = _prepare(q0, "simulate", batched=False)
-    _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate")
+    num_steps = _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate")
+    theta0_hat = q0[4] if theta0_hat is None else theta0_hat
+    _check_numbers("simulate", q0, path, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
+                   batched=False)
     if position_noise is not None:
         position_noise = jnp.asarray(position_noise, q0.dtype)
         if position_noise.shape != (num_steps + 1, 3):
@@ -466,7 +540,6 @@ def simulate(
                 f"simulate: `position_noise` must have shape (num_steps + 1, 3) = {(num_steps + 1, 3)}, "
                 f"got {position_noise.shape}."
             )
-    theta0_hat = q0[4] if theta0_hat is None else theta0_hat
     path, controller, kappa, v, dt, target_depth, theta0_hat = cast_floating(
         (path, controller, kappa, v, dt, target_depth, theta0_hat), q0.dtype)
     _check_start(path, q0, theta0_hat, "simulate")
@@ -524,7 +597,7 @@ def simulate_batch(
         :class:`Trajectory` whose arrays have a leading axis B.
     """
     q0 = _prepare(q0, "simulate_batch", batched=True)
-    _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate_batch")
+    num_steps = _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate_batch")
     batch = q0.shape[0]
 
     def axis(name: str, x: Any, single_ndim: int):
@@ -541,13 +614,16 @@ def simulate_batch(
         )
 
     theta0_hat = q0[:, 4] if theta0_hat is None else theta0_hat
+    _check_numbers("simulate_batch", q0, path, controller, kappa, v, dt, target_depth, theta0_hat, position_noise,
+                   batched=True)
     if position_noise is not None:
         position_noise = jnp.asarray(position_noise, q0.dtype)
         if position_noise.shape[-2:] != (num_steps + 1, 3):
             raise ValueError(
                 f"simulate_batch: `position_noise` must have shape ([B,] num_steps + 1, 3), got {position_noise.shape}."
             )
-    controller_axes = jax.tree.map(lambda leaf: axis("controller", leaf, 0), controller)
+    controller_axes = jax.tree_util.tree_map_with_path(
+        lambda key, leaf: axis("controller" + jax.tree_util.keystr(key), leaf, 0), controller)
     in_axes = (0, controller_axes, axis("kappa", kappa, 0), axis("v", v, 0), axis("dt", dt, 0),
                axis("target_depth", target_depth, 0), axis("theta0_hat", theta0_hat, 0),
                axis("position_noise", position_noise, 2))

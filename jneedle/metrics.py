@@ -105,7 +105,13 @@ def target_error(trajectory: Trajectory, target: ArrayLike) -> jax.Array:
 
 
 def clearance(trajectory: Trajectory, obstacles: Sequence[Any]) -> jax.Array:
-    """Minimum over active rows and obstacles of the signed surface distance (mm); inf if none."""
+    """Minimum over active rows and obstacles of the signed surface distance (mm); inf if none.
+
+    Raises:
+        ValueError: an obstacle with a concrete NaN, non-positive or otherwise invalid field.
+    """
+    for obstacle in obstacles:
+        obstacle.check()
     positions = trajectory.state[:, :3]
     result = jnp.asarray(jnp.inf, positions.dtype)
     for obstacle in obstacles:
@@ -120,7 +126,6 @@ def saturated_fraction(trajectory: Trajectory, omega_max: ArrayLike, relative_to
     return _active_mean(saturated.astype(trajectory.omega.dtype), trajectory.active)
 
 
-@jax.jit
 def tracking_metrics(
     path: Path,
     trajectory: Trajectory,
@@ -137,7 +142,17 @@ def tracking_metrics(
         target: ``(3,)`` target (mm); default: the path end.
         obstacles: obstacles with a ``signed_distance(p)`` method.
         omega_max: the rotation limit used (rad/s).
+
+    Raises:
+        ValueError: an invalid concrete obstacle (checked before tracing).
     """
+    for obstacle in obstacles:
+        obstacle.check()
+    return _tracking_metrics(path, trajectory, target=target, obstacles=obstacles, omega_max=omega_max)
+
+
+@jax.jit
+def _tracking_metrics(path, trajectory, *, target, obstacles, omega_max) -> TrackingMetrics:
     if trajectory.state.ndim != 2:
         raise ValueError("tracking_metrics: pass one trajectory; use jax.vmap for a batch.")
     e_y, e_z = lateral_errors(path, trajectory)

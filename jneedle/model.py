@@ -35,16 +35,19 @@ Frame Using a Reduced Order Bicycle Model", eq. (1), (2), (6).
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from jneedle import _validate
-from jneedle.numerics import sinc
+from jneedle.numerics import compensated_add, sinc
 from jneedle.rotations import rot_x, rot_z
 
 __all__ = [
     "STATE_SIZE",
+    "compensated_step",
     "dynamics",
     "rollout_open_loop",
     "rotation_matrix",
@@ -62,17 +65,22 @@ def _check_state(q: ArrayLike, owner: str, name: str = "q") -> jnp.ndarray:
             f"{owner}: `{name}` must have shape (5,) = (x, y, z, phi, theta), got shape {jnp.shape(q)}; "
             "for a batch of needles use jax.vmap."
         )
+    _validate.check_finite(name, q, owner)
     q = jnp.asarray(q)
     # An integer state (a literal like [0, 0, 0, 0, 1]) counts as the default float.
-    return q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(jnp.result_type(float))
+    q = q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(jnp.result_type(float))
+    _validate.check_precision(name, q.dtype, owner)
+    return q
 
 
-def _check_scalars(owner: str, **values: ArrayLike) -> None:
+def _check_scalars(owner: str, dtype: Any = None, **values: ArrayLike) -> None:
     for name, value in values.items():
         if jnp.ndim(value) != 0:
             raise ValueError(
                 f"{owner}: `{name}` must be a scalar, got shape {jnp.shape(value)}; for a batch use jax.vmap."
             )
+        if dtype is not None:
+            _validate.check_fits(name, value, dtype, owner)
 
 
 def rotation_matrix(phi: ArrayLike, theta: ArrayLike) -> jnp.ndarray:
@@ -121,9 +129,30 @@ def dynamics(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike) -> 
         (5,)
     """
     q = _check_state(q, "dynamics")
-    _check_scalars("dynamics", v=v, omega=omega, kappa=kappa)
+    _check_scalars("dynamics", q.dtype, v=v, omega=omega, kappa=kappa)
     velocity = jnp.asarray(v) * tip_direction(q)
     return jnp.concatenate([velocity, jnp.stack([jnp.asarray(omega, velocity.dtype), kappa * v])])
+
+
+def _increment(q: jax.Array, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, dt: ArrayLike) -> jax.Array:
+    """``step(q, ...) - q`` computed directly (no cancellation): the exact change over one step."""
+    phi, theta = q[3], q[4]
+    theta_rate = kappa * v
+    half = 0.5 * dt
+    # theta +- phi are linear in time with rates a +- w: integrate sin/cos of
+    # them exactly, evaluated at the midpoint of the step times a sinc.
+    plus_rate, minus_rate = theta_rate + omega, theta_rate - omega
+    plus_mid = theta + phi + plus_rate * half
+    minus_mid = theta - phi + minus_rate * half
+    plus_sinc, minus_sinc = sinc(plus_rate * half), sinc(minus_rate * half)
+    distance = v * dt
+    return jnp.stack([
+        distance * jnp.cos(theta + theta_rate * half) * sinc(theta_rate * half),
+        0.5 * distance * (jnp.sin(plus_mid) * plus_sinc + jnp.sin(minus_mid) * minus_sinc),
+        0.5 * distance * (jnp.cos(minus_mid) * minus_sinc - jnp.cos(plus_mid) * plus_sinc),
+        omega * dt,
+        theta_rate * dt,
+    ])
 
 
 def step(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, dt: ArrayLike) -> jnp.ndarray:
@@ -141,23 +170,32 @@ def step(q: ArrayLike, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, dt: Arr
 
     Returns:
         ``(5,)`` state at time ``t + dt``.
+
+    Raises:
+        ValueError: wrong shapes, or a concrete non-finite or complex input.
     """
     q = _check_state(q, "step")
-    _check_scalars("step", v=v, omega=omega, kappa=kappa, dt=dt)
-    x, y, z, phi, theta = q
-    theta_rate = kappa * v
-    half = 0.5 * dt
-    # theta +- phi are linear in time with rates a +- w: integrate sin/cos of
-    # them exactly, evaluated at the midpoint of the step times a sinc.
-    plus_rate, minus_rate = theta_rate + omega, theta_rate - omega
-    plus_mid = theta + phi + plus_rate * half
-    minus_mid = theta - phi + minus_rate * half
-    plus_sinc, minus_sinc = sinc(plus_rate * half), sinc(minus_rate * half)
-    distance = v * dt
-    x_next = x + distance * jnp.cos(theta + theta_rate * half) * sinc(theta_rate * half)
-    y_next = y + 0.5 * distance * (jnp.sin(plus_mid) * plus_sinc + jnp.sin(minus_mid) * minus_sinc)
-    z_next = z + 0.5 * distance * (jnp.cos(minus_mid) * minus_sinc - jnp.cos(plus_mid) * plus_sinc)
-    return jnp.stack([x_next, y_next, z_next, phi + omega * dt, theta + theta_rate * dt])
+    _check_scalars("step", q.dtype, v=v, omega=omega, kappa=kappa, dt=dt)
+    return q + _increment(q, v, omega, kappa, dt)
+
+
+def compensated_step(q: jax.Array, compensation: jax.Array, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike,
+                     dt: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """:func:`step` with Kahan-compensated accumulation (:func:`jneedle.numerics.compensated_add`).
+
+    What the rollouts use: over 1e6 steps a plain float32 sum of the position
+    drifts by tens of mm, the compensated one stays at the rounding of a single
+    step (``benchmarks/float32_drift.py``). Unchecked (called inside ``scan``).
+
+    Args:
+        q: state ``(5,)``.
+        compensation: ``(5,)`` carried rounding error (zeros at the start).
+        v, omega, kappa, dt: as in :func:`step`.
+
+    Returns:
+        ``(q_next, compensation_next)``.
+    """
+    return compensated_add(q, compensation, _increment(q, v, omega, kappa, dt))
 
 
 def rollout_open_loop(
@@ -181,6 +219,8 @@ def rollout_open_loop(
     q0 = _check_state(q0, "rollout_open_loop")  # an integer state becomes the default float
     # Everything in the scan carries q0's precision, so float32 stays float32.
     dtype = q0.dtype
+    for name, value in (("omegas", omegas), ("v", v)):
+        _validate.check_fits(name, value, dtype, "rollout_open_loop")
     omegas = jnp.asarray(omegas, dtype)
     if omegas.ndim != 1:
         raise ValueError(f"rollout_open_loop: `omegas` must have shape (T,), got shape {omegas.shape}.")
@@ -192,13 +232,13 @@ def rollout_open_loop(
             f"rollout_open_loop: `v` must be a scalar or have the shape of `omegas` {omegas.shape}, "
             f"got shape {speeds.shape}."
         )
-    _check_scalars("rollout_open_loop", kappa=kappa, dt=dt)
+    _check_scalars("rollout_open_loop", dtype, kappa=kappa, dt=dt)
     _validate.check_positive("dt", dt, "rollout_open_loop", "s")
     kappa, dt = jnp.asarray(kappa, dtype), jnp.asarray(dt, dtype)
 
-    def body(q, inputs):
-        q_next = step(q, inputs[0], inputs[1], kappa, dt)
-        return q_next, q_next
+    def body(carry, inputs):
+        q_next, compensation = compensated_step(*carry, inputs[0], inputs[1], kappa, dt)
+        return (q_next, compensation), q_next
 
-    _, states = jax.lax.scan(body, q0, (speeds, omegas))
+    _, states = jax.lax.scan(body, (q0, jnp.zeros_like(q0)), (speeds, omegas))
     return jnp.concatenate([q0[None], states], axis=0)

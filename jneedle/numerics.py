@@ -6,6 +6,11 @@ multiplication by zero and turns ``0 * inf`` into NaN. Each function here first
 replaces the singular input by a harmless value, evaluates on that, and only
 then selects; values *and* gradients are finite everywhere. Tests assert both.
 
+The singular case is always tested as *equality* (``x == 0``), never as
+``x > 0``: a NaN input compares False with everything, so it takes the regular
+branch and comes out as NaN. A guard written as ``x > 0`` would send NaN to the
+fallback and hide it (a NaN tip would look exactly on the path).
+
 This is the only module that should need these guards; everything else calls it.
 """
 
@@ -17,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-__all__ = ["cast_floating", "safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
+__all__ = ["cast_floating", "compensated_add", "safe_atan2", "safe_div", "safe_norm", "safe_normalize", "safe_sqrt", "sinc"]
 
 
 
@@ -33,7 +38,7 @@ def _sinc_series_radius(dtype) -> float:
 
 
 def safe_norm(x: ArrayLike, axis: int = -1, keepdims: bool = False) -> jnp.ndarray:
-    """Euclidean norm whose gradient at ``x = 0`` is 0 instead of NaN.
+    """Euclidean norm whose gradient at ``x = 0`` is 0 instead of NaN; NaN for a NaN entry.
 
     Args:
         x: array of any shape.
@@ -45,15 +50,15 @@ def safe_norm(x: ArrayLike, axis: int = -1, keepdims: bool = False) -> jnp.ndarr
     """
     x = jnp.asarray(x)
     squared = jnp.sum(x * x, axis=axis, keepdims=keepdims)
-    nonzero = squared > 0
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, squared, 1)), 0)
+    zero = squared == 0
+    return jnp.where(zero, 0, jnp.sqrt(jnp.where(zero, 1, squared)))
 
 
 def safe_sqrt(x: ArrayLike) -> jnp.ndarray:
-    """``sqrt(max(x, 0))`` with a zero (not infinite) gradient at ``x <= 0``."""
+    """``sqrt(max(x, 0))`` with a zero (not infinite) gradient at ``x <= 0``; NaN for NaN."""
     x = jnp.asarray(x)
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1)), 0)
+    nonpositive = x <= 0
+    return jnp.where(nonpositive, 0, jnp.sqrt(jnp.where(nonpositive, 1, x)))
 
 
 def safe_div(numerator: ArrayLike, denominator: ArrayLike, fallback: ArrayLike = 0.0) -> jnp.ndarray:
@@ -65,7 +70,7 @@ def safe_div(numerator: ArrayLike, denominator: ArrayLike, fallback: ArrayLike =
 
 
 def safe_normalize(x: ArrayLike, fallback: ArrayLike | None = None, axis: int = -1) -> jnp.ndarray:
-    """Unit vector ``x / |x|``; ``fallback`` (default: zeros) where ``x = 0``.
+    """Unit vector ``x / |x|``; ``fallback`` (default: zeros) where ``x = 0``; NaN where ``x`` has a NaN.
 
     Args:
         x: vectors along ``axis``.
@@ -74,11 +79,11 @@ def safe_normalize(x: ArrayLike, fallback: ArrayLike | None = None, axis: int = 
     """
     x = jnp.asarray(x)
     norm = safe_norm(x, axis=axis, keepdims=True)
-    nonzero = norm > 0
-    unit = x / jnp.where(nonzero, norm, 1)
+    zero = norm == 0
+    unit = x / jnp.where(zero, 1, norm)
     if fallback is None:
         fallback = jnp.zeros_like(x)
-    return jnp.where(nonzero, unit, fallback)
+    return jnp.where(zero, fallback, unit)
 
 
 def safe_atan2(y: ArrayLike, x: ArrayLike) -> jnp.ndarray:
@@ -102,6 +107,32 @@ def sinc(x: ArrayLike) -> jnp.ndarray:
     series = 1 - x2 / 6 * (1 - x2 / 20 * (1 - x2 / 42))
     x_large = jnp.where(small, 1, x)
     return jnp.where(small, series, jnp.sin(x_large) / x_large)
+
+
+def compensated_add(total: jax.Array, compensation: jax.Array, increment: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One step of Kahan's compensated summation: ``(total + increment, new compensation)``.
+
+    A long rollout adds ~1e-2 mm per step to a position of up to ~1e4 mm; in
+    float32 each plain addition rounds away up to half an ulp of the total
+    (~5e-4 mm at 1e4 mm), always in the same direction when the increment is
+    constant, so the error grows linearly with the number of steps. Carrying
+    the rounding error in ``compensation`` and feeding it back into the next
+    increment keeps the sum within a few ulp of the exact one, independent of
+    the number of steps (Kahan, "Further remarks on reducing truncation
+    errors", Commun. ACM 8(1), 1965). The first call takes ``compensation = 0``.
+    Exact in value for the tangents too: the compensation's derivative is 0.
+
+    Args:
+        total: the running sum, any shape.
+        compensation: the rounding error carried from the last step (same shape).
+        increment: what to add (same shape).
+
+    Returns:
+        ``(new_total, new_compensation)``.
+    """
+    corrected = increment - compensation
+    new_total = total + corrected
+    return new_total, (new_total - total) - corrected
 
 
 def cast_floating(tree: Any, dtype) -> Any:

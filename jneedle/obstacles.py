@@ -11,6 +11,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 from jneedle import _validate
@@ -34,7 +35,7 @@ class Sphere:
 
     def check(self) -> "Sphere":
         """Checks concrete values; returns ``self``."""
-        if jnp.shape(self.center)[-1:] != (3,):
+        if np.shape(self.center)[-1:] != (3,):
             raise ValueError(f"Sphere: `center` must have shape (3,), got shape {jnp.shape(self.center)}.")
         _validate.check_finite("center", self.center, "Sphere")
         _validate.check_positive("radius", self.radius, "Sphere", "mm")
@@ -64,7 +65,7 @@ class Cylinder:
     def check(self) -> "Cylinder":
         """Checks concrete values; returns ``self``."""
         for name in ("center", "axis"):
-            if jnp.shape(getattr(self, name))[-1:] != (3,):
+            if np.shape(getattr(self, name))[-1:] != (3,):
                 raise ValueError(f"Cylinder: `{name}` must have shape (3,), got shape {jnp.shape(getattr(self, name))}.")
             _validate.check_finite(name, getattr(self, name), "Cylinder")
         _validate.check_nonzero_vector("axis", self.axis, "Cylinder")
@@ -87,5 +88,5 @@ class Cylinder:
 
 
 def signed_distance(obstacle: Any, p: ArrayLike) -> jax.Array:
-    """Signed surface distance of ``p`` to any obstacle (mm)."""
-    return obstacle.signed_distance(p)
+    """Signed surface distance of ``p`` to any obstacle (mm), after the obstacle's checks (concrete values only)."""
+    return obstacle.check().signed_distance(p)

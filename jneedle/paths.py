@@ -144,6 +144,14 @@ class Path(abc.ABC):
         owner = type(self).__name__
         for name, kind in self._field_kinds.items():
             value = getattr(self, name)
+            # Exact shapes (static, so traced leaves too): construction accepts
+            # leading batch axes for vmap, a consumer takes one path.
+            shape = jnp.shape(value)
+            expected = {_VECTOR: shape == (3,), _POINTS: len(shape) == 2}.get(kind, shape == ())
+            if not expected:
+                wanted = {_VECTOR: "(3,)", _POINTS: "(n + 1, 3)"}.get(kind, "() (a scalar)")
+                raise ValueError(f"{owner}: `{name}` must have shape {wanted} for one path, got shape {shape}; "
+                                 f"for a batch of paths, jax.vmap the function over the path.")
             if not _validate.is_concrete(value):
                 continue
             _validate.check_finite(name, value, owner)

@@ -399,7 +399,7 @@ def test_simulate_batch_does_not_retrace_on_new_values(monkeypatch):
 
 
 def test_status_messages():
-    assert [s.value for s in Status] == [0, 1, 2, 3, 4]
+    assert [s.value for s in Status] == [0, 1, 2, 3, 4, 5, 6]
     assert Status(1).message == "reached end"
     for status in Status:
         assert status.message == status.name.replace("_", " ")
