@@ -34,6 +34,21 @@ from jneedle.scenarios import Scenario, ScenarioError, paper_scenarios, turning_
 
 __version__ = "0.1.0"
 
+#: Modules imported on first use (``jneedle.plotting`` imports matplotlib).
+_LAZY_MODULES = ("estimators", "evaluation", "planning", "plotting")
+
+
+def __getattr__(name: str):
+    if name in _LAZY_MODULES:
+        import importlib
+
+        return importlib.import_module(f"jneedle.{name}")
+    raise AttributeError(f"module 'jneedle' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY_MODULES))
+
 __all__ = [
     "Arc",
     "Bezier",

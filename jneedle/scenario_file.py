@@ -147,6 +147,16 @@ class TuningSetup:
     weights: Any
     path_given: bool = True
 
+    def run(self, *args: Any, **kwargs: Any) -> Any:
+        """The scenario's :meth:`~jneedle.scenarios.Scenario.run` (same arguments)."""
+        return self.scenario.run(*args, **kwargs)
+
+    def sample(self, key: Any, batch: int) -> dict:
+        """``batch`` needles drawn from the file's uncertainty: :func:`jneedle.tuning.sample_conditions`."""
+        from jneedle import tuning
+
+        return tuning.sample_conditions(key, self.scenario, self.uncertainty, batch)
+
 
 class _Range(NamedTuple):
     """An interval of allowed values, written as in the docstring: ``(0, 1]``."""

@@ -190,14 +190,34 @@ class Scenario:
         fields.update(overrides)
         return FLController(**fields)
 
-    def run(self, controller: FLController | None = None, q0: Any = None, **kwargs: Any) -> Trajectory:
-        """Simulates the scenario (a batch if ``q0`` is ``(B, 5)``), after :meth:`check`."""
+    def run(self, controller: FLController | None = None, q0: Any = None, kappa: Any = None,
+            **kwargs: Any) -> Trajectory:
+        """Simulates the scenario after :meth:`check`: one needle, or a batch.
+
+        Args:
+            controller: default :meth:`controller` (the scenario's gains).
+            q0: ``(5,)`` or ``(B, 5)`` starts; default the scenario's.
+            kappa: the plant's curvature (1/mm), a scalar or ``(B,)`` (one per
+                needle); default the scenario's.
+            **kwargs: passed on to :func:`~jneedle.simulate` / :func:`~jneedle.simulate_batch`
+                (``num_steps``, ``save_every``, ``position_noise``, ...).
+
+        Returns:
+            A :class:`~jneedle.closed_loop.Trajectory`, batched (leading axis B)
+            when ``q0`` or ``kappa`` has a batch axis (an unbatched one is shared).
+        """
         self.check()
         controller = self.controller() if controller is None else controller
-        q0 = self.q0 if q0 is None else jnp.asarray(q0)
-        run = simulate_batch if jnp.ndim(q0) == 2 else simulate
-        return run(self.path, q0, controller, kappa=self.kappa, num_steps=self.num_steps, v=self.v, dt=self.dt,
-                   target_depth=self.target_depth, **kwargs)
+        q0 = jnp.asarray(self.q0 if q0 is None else q0)
+        kappa = self.kappa if kappa is None else kappa
+        batch = jnp.shape(q0)[0] if jnp.ndim(q0) == 2 else jnp.shape(kappa)[0] if jnp.ndim(kappa) == 1 else None
+        options = dict(num_steps=self.num_steps, v=self.v, dt=self.dt, target_depth=self.target_depth)
+        options.update(kwargs)
+        if batch is None:
+            return simulate(self.path, q0, controller, kappa=kappa, **options)
+        if jnp.ndim(q0) == 1:
+            q0 = jnp.tile(q0, (batch, 1))
+        return simulate_batch(self.path, q0, controller, kappa=kappa, **options)
 
 
 #: A target farther than this (mm) from the path is refused by :meth:`Scenario.check`.
