@@ -6,8 +6,10 @@ exactly the same numbers and the same selection), plus a JSON header with the
 step, the loss and validation histories, the selected step and its objective,
 and a ``fingerprint`` of the run's configuration. :func:`load_checkpoint` rebuilds
 the pytrees on the structure of a template (the fresh ``params`` and
-``optimizer.init(params)`` of the same run) and refuses a file whose leaves,
-shapes, dtypes or fingerprint differ. Writes go through
+``optimizer.init(params)`` of the same run) and refuses, with one line naming
+the file (:class:`CheckpointError`), a file it cannot read (truncated, corrupt,
+empty), a header with fields of the wrong types, leaves, shapes, dtypes or a
+fingerprint that differ, and NaN or infinite leaves. Writes go through
 :func:`jneedle.io.write_bytes_atomic` (temporary file, fsync, rename): a run
 killed mid-write leaves the previous checkpoint intact.
 """
@@ -24,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jneedle.io import json_safe, write_bytes_atomic
+from jneedle import io as _files
 
 __all__ = ["CheckpointError", "TuningState", "load_checkpoint", "save_checkpoint"]
 
@@ -62,44 +64,75 @@ class TuningState:
 
 
 def save_checkpoint(filename: str | os.PathLike, state: TuningState, fingerprint: str = "") -> None:
-    """Writes ``state`` to ``filename`` atomically (see the module docstring)."""
+    """Writes ``state`` to ``filename`` atomically (see the module docstring).
+
+    Raises:
+        ValueError: a floating-point leaf holds NaN or infinity (nothing is written).
+        OSError: the file could not be written (the previous one is intact).
+    """
     best = state.params if state.best_params is None else state.best_params
     leaves = jax.tree.leaves((state.params, state.opt_state, best))
+    bad = _first_nonfinite(leaves)
+    if bad is not None:
+        # Such a file could never be resumed (load_checkpoint refuses it); the previous one is kept.
+        raise ValueError(f"save_checkpoint: array {bad} of the state of step {state.step} holds NaN or infinite "
+                         f"values; not saved.")
     # JSON has no inf: an objective not yet set (or infeasible) is stored as null.
     objective = state.best_objective if math.isfinite(state.best_objective) else None
     header = {"format": _FORMAT, "step": int(state.step), "fingerprint": fingerprint,
               "history": list(state.history), "num_leaves": len(leaves), "best_step": int(state.best_step),
               "best_objective": objective, "tracks_best": state.best_params is not None,
-              "validation": json_safe(list(state.validation))}
+              "validation": _files.json_safe(list(state.validation))}
     buffer = _io.BytesIO()
     arrays = {f"leaf_{index}": np.asarray(leaf) for index, leaf in enumerate(leaves)}
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
-    write_bytes_atomic(filename, buffer.getvalue())
+    # Through the module (not a copied name), so one patch of jneedle.io reaches every writer.
+    _files.write_bytes_atomic(filename, buffer.getvalue())
 
 
 def load_checkpoint(filename: str | os.PathLike, params_template: Any, opt_state_template: Any,
                     fingerprint: str = "") -> TuningState:
     """Reads a checkpoint onto the structure of the templates.
 
+    Nothing is written, whatever the file holds.
+
     Raises:
-        CheckpointError: the file is unreadable, or its leaves, shapes, dtypes
-            or fingerprint do not match this run.
+        CheckpointError: one line naming the file: it is unreadable (missing,
+            truncated, corrupt, empty, not a checkpoint), its header fields have
+            the wrong types, an array is missing, its leaves, shapes, dtypes or
+            fingerprint do not match this run, or a floating-point leaf holds
+            NaN or infinity (the run that wrote it diverged).
     """
     source = os.fspath(filename)
     try:
         with np.load(source, allow_pickle=False) as data:
+            names = set(data.files)
+            if "header" not in names:
+                raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (no header).")
             header = json.loads(bytes(data["header"]).decode())
-            arrays = {name: data[name] for name in data.files if name != "header"}
-    except (OSError, ValueError, KeyError) as error:
-        raise CheckpointError(f"{source}: cannot read the checkpoint ({error}).") from None
-    if header.get("format") != _FORMAT:
-        raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (format {header.get('format')!r}).")
-    if header.get("fingerprint") != fingerprint:
+            arrays = {name: data[name] for name in names - {"header"}}
+    except CheckpointError:
+        raise
+    except Exception as error:  # noqa: BLE001
+        # A cut-short, corrupt or foreign file fails in many ways (zipfile.BadZipFile,
+        # EOFError, zlib.error, UnicodeDecodeError, JSONDecodeError, OSError, ...): all
+        # mean the same to the caller.
+        raise CheckpointError(f"{source}: cannot read the checkpoint ({type(error).__name__}: "
+                              f"{str(error)[:200]}).") from None
+    _check_header(header, source)
+    if header["fingerprint"] != fingerprint:
         raise CheckpointError(f"{source}: the checkpoint was written by a run with another configuration "
                               f"(scenario, tuning choices, precision or seed); start a new run instead.")
     template_leaves, treedef = jax.tree.flatten((params_template, opt_state_template, params_template))
-    if header.get("num_leaves") != len(template_leaves):
-        raise CheckpointError(f"{source}: {header.get('num_leaves')} arrays, this run has {len(template_leaves)}.")
+    if header["num_leaves"] != len(template_leaves):
+        raise CheckpointError(f"{source}: {header['num_leaves']} arrays, this run has {len(template_leaves)}.")
+    expected_names = {f"leaf_{index}" for index in range(len(template_leaves))}
+    if set(arrays) != expected_names:
+        missing, extra = sorted(expected_names - set(arrays)), sorted(set(arrays) - expected_names)
+        raise CheckpointError(f"{source}: the arrays do not match the header (missing {missing or 'none'}, "
+                              f"unexpected {extra or 'none'}).")
+    paths = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(
+        (params_template, opt_state_template, params_template))[0]]
     leaves = []
     for index, template in enumerate(template_leaves):
         array = arrays[f"leaf_{index}"]
@@ -107,13 +140,65 @@ def load_checkpoint(filename: str | os.PathLike, params_template: Any, opt_state
         if array.shape != expected.shape or array.dtype != expected.dtype:
             raise CheckpointError(f"{source}: array {index} is {array.dtype}{list(array.shape)}, this run has "
                                   f"{expected.dtype}{list(expected.shape)}.")
+        if _first_nonfinite([array]) is not None:
+            # A run stops before saving a non-finite state, so such a file is damaged or
+            # was written by a diverged run: resuming would only propagate the NaNs.
+            raise CheckpointError(f"{source}: array {index} {paths[index]} holds NaN or infinite values; "
+                                  f"it cannot be resumed (start a new run).")
         leaves.append(jax.numpy.asarray(array))
     params, opt_state, best = jax.tree.unflatten(treedef, leaves)
     objective = header["best_objective"]
-    return TuningState(step=int(header["step"]), params=params, opt_state=opt_state,
+    return TuningState(step=header["step"], params=params, opt_state=opt_state,
                        history=tuple(header["history"]), best_params=best if header["tracks_best"] else None,
-                       best_step=int(header["best_step"]), best_objective=math.inf if objective is None else objective,
+                       best_step=header["best_step"], best_objective=math.inf if objective is None else objective,
                        validation=tuple(_restore_record(record) for record in header["validation"]))
+
+
+def _first_nonfinite(leaves: list) -> int | None:
+    """The index of the first floating-point leaf with a NaN or an infinity, or None."""
+    for index, leaf in enumerate(leaves):
+        array = np.asarray(leaf)
+        if np.issubdtype(array.dtype, np.inexact) and not np.all(np.isfinite(array)):
+            return index
+    return None
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_header(header: Any, source: str) -> None:
+    """Refuses a header whose fields have the wrong types or contradict each other (CheckpointError)."""
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (the header is not a JSON object).")
+    if header.get("format") != _FORMAT:
+        raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (format {header.get('format')!r}).")
+    step = header.get("step")
+    checks = (
+        ("step", lambda x: _is_int(x) and x >= 0, "an int >= 0"),  # first: the checks below use it
+        ("fingerprint", lambda x: isinstance(x, str), "a string"),
+        ("num_leaves", lambda x: _is_int(x) and x >= 0, "an int >= 0"),
+        ("history", lambda x: isinstance(x, list) and all(
+            isinstance(row, dict) and all(v is None or _is_number(v) for v in row.values()) for row in x),
+         "a list of dicts of numbers"),
+        ("best_step", lambda x: _is_int(x) and -1 <= x <= step, f"an int in [-1, step = {step}]"),
+        ("best_objective", lambda x: x is None or _is_number(x), "a number or null"),
+        ("tracks_best", lambda x: isinstance(x, bool), "true or false"),
+        ("validation", lambda x: isinstance(x, list) and all(
+            isinstance(record, dict) and _is_int(record.get("step")) for record in x),
+         "a list of records with an int `step`"),
+    )
+    for name, valid, allowed in checks:
+        if name not in header:
+            raise CheckpointError(f"{source}: the header has no `{name}` field.")
+        if not valid(header[name]):
+            shown = json.dumps(header[name])
+            raise CheckpointError(f"{source}: the header field `{name}` must be {allowed}, got "
+                                  f"{shown if len(shown) <= 60 else shown[:57] + '...'}.")
 
 
 def _restore_record(record: dict) -> dict:

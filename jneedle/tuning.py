@@ -34,7 +34,13 @@ plant, :meth:`~jneedle.scenarios.Scenario.check`). The untuned scenario (its own
 path and gains) is the first candidate (``best_step = -1``). The run returns the best feasible candidate, so
 it never ends worse than its start on its own validation objective; before
 and after are then measured on a separate test batch
-(:mod:`jneedle.evaluation`).
+(:mod:`jneedle.evaluation`). A step whose loss, metrics or parameters are not
+finite ends the run (:class:`NonFiniteStep`, the last good state saved);
+``should_stop`` ends it between steps (a signal handler's flag).
+
+**Before anything compiles**, :func:`problem_from_scenario` checks the
+choices and the uncertainty (:meth:`Uncertainty.check`: its extreme needles,
+:data:`EXTREME_SIGMAS` standard deviations out, must be valid starts).
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 import warnings
 from typing import Any, Callable
 
@@ -51,11 +58,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jneedle import _validate
 from jneedle import evaluation as _evaluation
 from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.checkpoints import TuningState
-from jneedle.closed_loop import Trajectory, simulate, simulate_batch
+from jneedle.closed_loop import Trajectory, _check_start, simulate, simulate_batch
 from jneedle.control import FLController
 from jneedle.estimators import Pathwise
 from jneedle.objectives import LossWeights, loss_terms, weighted_terms
@@ -63,8 +71,12 @@ from jneedle.paths import Bezier, Path
 from jneedle.scenarios import Scenario, ScenarioError, turning_limit
 
 __all__ = [
+    "EXTREME_SIGMAS",
+    "GRADIENT_METRICS",
+    "MAX_NOISE_STD",
     "TUNE_CHOICES",
     "NoFeasibleCandidate",
+    "NonFiniteStep",
     "Setup",
     "TuningProblem",
     "Uncertainty",
@@ -82,6 +94,7 @@ __all__ = [
     "make_random_search_update",
     "make_update",
     "needle_objective",
+    "nonfinite_reason",
     "optimize",
     "params_setup",
     "path_from_params",
@@ -120,6 +133,117 @@ class Uncertainty:
     offset_std: Any = 0.1
     heading_std: Any = 0.005
     noise_std: float = static_field(default=0.0)
+
+    def check(self, scenario: Scenario, path: Path | None = None) -> "Uncertainty":
+        """Refuses an uncertainty whose needles the law cannot start from; returns ``self``.
+
+        Every field must be a finite scalar in its range; the extreme needles
+        are :data:`EXTREME_SIGMAS` standard deviations out:
+
+        * ``kappa_spread`` in [0, 1) (relative): the softest and stiffest
+          plants keep a curvature > 0;
+        * ``heading_std`` in [0, h]: the extreme ``theta0 +- EXTREME_SIGMAS
+          heading_std`` keep ``|sin(theta)| >= |sin(theta0)| / 4`` without
+          crossing ``sin(theta) = 0`` (``a11``, the steering authority of the
+          FL law, is proportional to ``sin(theta)``);
+        * ``offset_std`` in [0, o]: the starts offset by ``EXTREME_SIGMAS
+          offset_std`` in 16 directions of the y-z plane pass the start checks
+          of :func:`~jneedle.closed_loop.simulate` (inside the tube of the path
+          transform, not behind the path's start) on ``path`` (default: the
+          scenario's) and on the scenario's path; ``o`` depends on the
+          path's geometry at the entry and is found by bisection;
+        * ``noise_std`` in [0, :data:`MAX_NOISE_STD`] (mm).
+
+        Only concrete values are checked (nothing under ``jit``).
+
+        Raises:
+            ValueError: naming ``uncertainty.<field>``, the value and the allowed range.
+        """
+        values = {}
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not _validate.is_concrete(value):
+                return self
+            array = np.asarray(value)
+            if array.ndim != 0 or not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
+                raise ValueError(f"uncertainty.{field.name}: must be a real number, got {_validate.short(value)}.")
+            values[field.name] = float(array)
+        for name, x in values.items():
+            if not (math.isfinite(x) and x >= 0):
+                raise ValueError(f"uncertainty.{name}: must be finite and >= 0, got {x!r}.")
+        if not values["kappa_spread"] < 1:
+            raise ValueError(f"uncertainty.kappa_spread = {values['kappa_spread']!r}: must be in [0, 1) "
+                             f"(relative; the softest plant kappa (1 - spread) must keep a curvature > 0).")
+        if values["noise_std"] > MAX_NOISE_STD:
+            raise ValueError(f"uncertainty.noise_std = {values['noise_std']!r} mm: must be in [0, {MAX_NOISE_STD:g}] "
+                             f"mm (needle-tip imaging is good to 0.1 - 1 mm; a larger noise exceeds the target region, "
+                             f"0.5 mm in radius by default, and the objective cannot tell setups apart).")
+        theta0 = float(np.asarray(scenario.q0)[4])
+        heading_max = _heading_std_max(theta0)
+        if values["heading_std"] > heading_max:
+            raise ValueError(f"uncertainty.heading_std = {values['heading_std']!r} rad: must be in "
+                             f"[0, {_round_down(heading_max)}] rad for theta0 = {theta0:.4g} rad (its "
+                             f"{EXTREME_SIGMAS:g}-sigma headings must keep |sin(theta)| >= |sin(theta0)| / 4, away "
+                             f"from sin(theta) = 0 where the FL law cannot steer).")
+        for candidate in {id(p): p for p in (scenario.path, scenario.path if path is None else path)}.values():
+            reason = _extreme_start_error(candidate, scenario, EXTREME_SIGMAS * values["offset_std"])
+            if reason is not None:
+                # The allowed range: the largest offset whose extreme starts are valid, by bisection
+                # (the start itself, offset 0, is valid: Scenario.check puts it on the path's start).
+                low, high = 0.0, EXTREME_SIGMAS * values["offset_std"]
+                for _ in range(30):
+                    middle = 0.5 * (low + high)
+                    low, high = (middle, high) if _extreme_start_error(candidate, scenario, middle) is None else \
+                        (low, middle)
+                raise ValueError(
+                    f"uncertainty.offset_std = {values['offset_std']!r} mm: must be in "
+                    f"[0, {_round_down(low / EXTREME_SIGMAS)}] mm for scenario {scenario.name!r} (its "
+                    f"{EXTREME_SIGMAS:g}-sigma starts, {EXTREME_SIGMAS * values['offset_std']:.4g} mm off the entry, "
+                    f"must be valid starts; {reason})")
+        return self
+
+
+#: How many standard deviations out :meth:`Uncertainty.check` puts its extreme
+#: needles. A test batch of 256 needles draws ~1,000 normal offsets and
+#: headings: one lands beyond 4 sigma with probability ~6 %, beyond 5 sigma
+#: with ~0.06 %.
+EXTREME_SIGMAS = 5.0
+
+#: The largest imaging noise ``Uncertainty.noise_std`` (mm): needle-tip
+#: imaging (ultrasound, CT, electromagnetic tracking) is good to 0.1 - 1 mm,
+#: and a larger noise is as large as the default target region (0.5 mm radius)
+#: and clearance margin (2 mm), so the objective could not tell setups apart.
+MAX_NOISE_STD = 1.0
+
+
+def _round_down(x: float) -> str:
+    """``x`` rounded down to 3 significant digits (an allowed maximum must stay allowed)."""
+    if x <= 0:
+        return "0"
+    scale = 10.0 ** (math.floor(math.log10(x)) - 2)
+    return f"{math.floor(x / scale) * scale:.3g}"
+
+
+def _heading_std_max(theta0: float) -> float:
+    """The largest ``heading_std`` whose extreme headings keep ``|sin| >= |sin(theta0)| / 4`` (see ``check``)."""
+    edge = math.asin(abs(math.sin(theta0)) / 4)  # distance from a zero of sin to where |sin| = |sin(theta0)| / 4
+    below = math.floor(theta0 / math.pi) * math.pi  # the zero of sin at or below theta0
+    return max(0.0, min(theta0 - below - edge, below + math.pi - edge - theta0)) / EXTREME_SIGMAS
+
+
+def _extreme_start_error(path: Path, scenario: Scenario, offset: float) -> str | None:
+    """Why a start ``offset`` mm off ``scenario.q0`` in one of 16 y-z directions is refused, or None."""
+    q0 = np.asarray(scenario.q0, dtype=float)
+    angles = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    starts = np.tile(q0, (angles.size, 1))
+    starts[:, 1] += offset * np.cos(angles)
+    starts[:, 2] += offset * np.sin(angles)
+    try:
+        _check_start(path, jnp.asarray(starts, jnp.asarray(scenario.q0).dtype), q0[4], "start")
+    except ValueError as error:
+        # The rows are this check's own starts, not the user's: drop the "start: " owner and the row.
+        return re.sub(r" \(row \d+\)", "", str(error).removeprefix("start: ")).rstrip(".")
+    return None
 
 
 def kappa_range(scenario: Scenario, uncertainty: Uncertainty) -> tuple[Any, Any]:
@@ -298,7 +422,8 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
         sigma_gains, sigma_path, target_radius: see :class:`TuningProblem`.
 
     Raises:
-        ValueError: an invalid choice, before anything is traced.
+        ValueError: an invalid choice, or an uncertainty that :meth:`Uncertainty.check`
+            refuses, before anything is traced.
     """
     scenario.check()
     if tune not in TUNE_CHOICES:
@@ -325,8 +450,12 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
     if points.shape[0] < (4 if fix_end else 3):
         raise ValueError(f"problem_from_scenario: the Bezier needs at least {4 if fix_end else 3} control points "
                          f"to have a free one, got {points.shape[0]}.")
+    uncertainty = Uncertainty() if uncertainty is None else uncertainty
+    # Before anything compiles: an uncertainty whose extreme needles cannot start would
+    # otherwise run to the end on garbage (or NaN) rollouts.
+    uncertainty.check(scenario, None if tune == "gains" else Bezier(points))
     problem = TuningProblem(scenario=scenario, head=points[:2], tail=points[-1:] if fix_end else points[:0],
-                            uncertainty=Uncertainty() if uncertainty is None else uncertainty,
+                            uncertainty=uncertainty,
                             weights=LossWeights() if weights is None else weights, damping=damping,
                             sigma_gains=sigma_gains, sigma_path=sigma_path, target_radius=target_radius, tune=tune,
                             batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient,
@@ -697,10 +826,55 @@ def selected_setup(problem: TuningProblem, state: TuningState) -> Setup:
     return params_setup(problem, state.best_params, f"step {state.best_step}")
 
 
+#: Metrics that describe the gradient estimate, not the parameters: a non-finite
+#: gradient only skips its step (``apply_if_finite`` in :func:`make_optimizer`),
+#: so these may be NaN or infinite without stopping a run.
+GRADIENT_METRICS = frozenset({"grad_norm", "variance", "alpha", "surrogate_value", "skipped_steps"})
+
+
+class NonFiniteStep(ArithmeticError):
+    """A step of :func:`optimize` produced a non-finite loss, metric or parameters.
+
+    Attributes:
+        step: the step that failed (1 for the first).
+        reason: what was not finite.
+        state: the last good :class:`~jneedle.checkpoints.TuningState` (``step - 1`` steps done).
+    """
+
+    def __init__(self, step: int, reason: str, state: TuningState):
+        super().__init__(f"step {step}: {reason}")
+        self.step, self.reason, self.state = step, reason, state
+
+
+def nonfinite_reason(metrics: dict[str, float], params: dict[str, Any]) -> str | None:
+    """Why a step's result may not be kept, or None.
+
+    Not kept: a non-finite ``loss``, a NaN metric other than :data:`GRADIENT_METRICS`
+    (an infinite one, such as the clearance without obstacles, is a value), a
+    non-finite parameter, or gains (of a :func:`initial_params` pytree) that
+    overflow (``exp(log_k)`` infinite or 0).
+    """
+    loss = metrics.get("loss")
+    if loss is not None and not math.isfinite(loss):
+        return f"the loss is {'NaN' if math.isnan(loss) else loss}"
+    for name, value in metrics.items():
+        if name not in GRADIENT_METRICS and math.isnan(value):
+            return f"the metric `{name}` is NaN"
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        if not np.all(np.isfinite(np.asarray(leaf))):
+            return f"the parameter {jax.tree_util.keystr(path)} is not finite"
+    if not (isinstance(params, dict) and "gains" in params):  # optimize runs any pytree; only ours has gains
+        return None
+    gains = {name: float(value) for name, value in _gains(params).items()}
+    if not all(math.isfinite(value) and value > 0 for value in gains.values()):
+        return f"the gains overflowed (k1 = {gains['k1']:.4g} /mm^2, k2 = {gains['k2']:.4g} /mm)"
+    return None
+
+
 def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array,
              validate_fn: Callable | None = None, validate_every: int = 1, callback: Callable | None = None,
              validation_callback: Callable | None = None, checkpoint_every: int = 0,
-             save: Callable | None = None) -> TuningState:
+             save: Callable | None = None, should_stop: Callable[[], bool] | None = None) -> TuningState:
     """Runs ``update`` from ``state.step`` to ``steps`` with validation selection; resumable, interruptible.
 
     Selection: ``validate_fn(params, step) -> dict`` (from :func:`validate`;
@@ -722,16 +896,32 @@ def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array
         callback: ``callback(state, metrics)`` after each step (progress lines).
         validation_callback: ``validation_callback(state, record)`` after each validation.
         checkpoint_every: call ``save(state)`` every this many steps (0: never);
-            ``save`` is also called after the last step and on ``KeyboardInterrupt``
-            (then re-raised), so an interrupted run can resume where it stopped.
+            ``save`` is also called at the end (the last step, or a stop), and on
+            ``KeyboardInterrupt`` (then re-raised), so a run can resume where it stopped.
         save: ``save(state)``, e.g. :func:`~jneedle.checkpoints.save_checkpoint` bound to a file.
+        should_stop: ``should_stop() -> bool``, asked between steps (after a
+            step, its validation and its checkpoint): True ends the run early,
+            after saving; the state returned then has ``step < steps``. A
+            signal handler that sets a flag makes a run interruptible without
+            raising inside XLA.
 
     Returns:
         The final state; ``history`` has one dict of floats per step,
         ``validation`` one record per validation.
+
+    Raises:
+        NonFiniteStep: a step's loss, metrics or parameters were not finite
+            (:func:`nonfinite_reason`); the last good state is saved first (the
+            bad one never is) and carried by the exception.
     """
     if not (isinstance(validate_every, int) and validate_every >= 1):
         raise ValueError(f"optimize: `validate_every` must be an int >= 1, got {validate_every!r}.")
+    saved = [None]
+
+    def checkpoint(state: TuningState) -> None:
+        if save is not None and state is not saved[0]:
+            save(state)
+            saved[0] = state
 
     def validated(state: TuningState) -> TuningState:
         if validate_fn is None or any(record["step"] == state.step for record in state.validation):
@@ -752,23 +942,25 @@ def optimize(update: Callable, state: TuningState, *, steps: int, key: jax.Array
         # its validation validates it now, as the uninterrupted run did.
         if state.step == 0 or state.step % validate_every == 0 or state.step == steps:
             state = validated(state)
-        while state.step < steps:
+        while state.step < steps and not (should_stop is not None and should_stop()):
             params, opt_state, metrics = update(state.params, state.opt_state, step_key(key, state.step))
             metrics = {name: float(value) for name, value in metrics.items()}
+            reason = nonfinite_reason(metrics, params)
+            if reason is not None:
+                checkpoint(state)
+                raise NonFiniteStep(state.step + 1, reason, state)
             state = dataclasses.replace(state, step=state.step + 1, params=params, opt_state=opt_state,
                                         history=state.history + (metrics,))
             if callback is not None:
                 callback(state, metrics)
             if state.step % validate_every == 0 or state.step == steps:
                 state = validated(state)
-            if save is not None and checkpoint_every and state.step % checkpoint_every == 0 and state.step < steps:
-                save(state)
+            if checkpoint_every and state.step % checkpoint_every == 0 and state.step < steps:
+                checkpoint(state)
     except KeyboardInterrupt:
-        if save is not None:
-            save(state)
+        checkpoint(state)
         raise
-    if save is not None:
-        save(state)
+    checkpoint(state)
     return state
 
 

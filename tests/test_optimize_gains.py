@@ -40,7 +40,7 @@ def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
     result = _run("--scenario", str(bad), "--out", str(tmp_path / "out"))
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "`obstacles[0].radius`: must be > 0" in lines[0], result.stderr
+    assert len(lines) == 1 and "`obstacles[0].radius`" in lines[0] and "-5" in lines[0], result.stderr
     assert not (tmp_path / "out").exists()
     missing = _run("--scenario", str(tmp_path / "none.json"))
     assert missing.returncode == 2 and "cannot read the scenario file" in missing.stderr
@@ -65,9 +65,8 @@ def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypat
     assert (out / "result.json").read_text() == "{}"
     args = optimize_gains.parse_args([])
     monkeypatch.chdir(tmp_path)
-    first = optimize_gains.choose_out(args, "case")
-    os.makedirs(first)
-    assert optimize_gains.choose_out(args, "case") == first + "-2"
+    first = optimize_gains.create_out(args, "case", {})
+    assert optimize_gains.create_out(args, "case", {}) == first + "-2"
 
 
 _TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--val-batch", "2", "--test-batch", "2", "--pairs", "2",
@@ -95,12 +94,14 @@ def _same_result(out, reference):
 def test_interrupted_run_resumes_to_the_uninterrupted_result(reference_run, tmp_path, monkeypatch, capsys):
     scenario, _, reference = reference_run
     out = tmp_path / "broken"
-    # Ctrl-C after step 2: a checkpoint is saved and the message says how to resume.
+    # Ctrl-C after step 2: the step finishes, a checkpoint is saved and the message says how to resume.
+    import signal
+
     original = optimize_gains.progress_line
 
     def interrupt(state, *args):
         if state.step == 2:
-            raise KeyboardInterrupt
+            os.kill(os.getpid(), signal.SIGINT)
         return original(state, *args)
 
     monkeypatch.setattr(optimize_gains, "progress_line", interrupt)
