@@ -20,8 +20,7 @@ import pytest
 from jneedle import checkpoints, tuning
 
 SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "tuning", "optimize_gains.py")
-sys.path.insert(0, os.path.dirname(SCRIPT))
-import optimize_gains  # noqa: E402
+from jneedle.cli import tune as optimize_gains  # noqa: E402  (the program behind tuning/optimize_gains.py)
 
 FLAGS = ["--x64", "--steps", "3", "--batch", "2", "--val-batch", "2", "--test-batch", "2", "--pairs", "2",
          "--validate-every", "1", "--checkpoint-every", "1", "--no-plots", "--tune", "gains",

@@ -12,8 +12,7 @@ import jneedle
 from jneedle import checkpoints
 
 SCRIPT = os.path.join(os.path.dirname(__file__), os.pardir, "tuning", "optimize_gains.py")
-sys.path.insert(0, os.path.dirname(SCRIPT))
-import optimize_gains  # noqa: E402
+from jneedle.cli import tune as optimize_gains  # noqa: E402  (the program behind tuning/optimize_gains.py)
 
 
 def _short_scenario(tmp_path, num_steps=300):

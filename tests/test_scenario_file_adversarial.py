@@ -6,7 +6,6 @@ import copy
 import gzip
 import json
 import os
-import sys
 
 import numpy as np
 import pytest
@@ -552,12 +551,9 @@ _CLI_CASES = [
 
 @pytest.fixture(scope="module")
 def optimize_gains():
-    sys.path.insert(0, os.path.join(ROOT, "tuning"))
-    try:
-        import optimize_gains
-    finally:
-        sys.path.remove(os.path.join(ROOT, "tuning"))
-    return optimize_gains
+    from jneedle.cli import tune  # the program behind tuning/optimize_gains.py
+
+    return tune
 
 
 @pytest.mark.parametrize("description, content, expected", _CLI_CASES, ids=[c[0] for c in _CLI_CASES])
