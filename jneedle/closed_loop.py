@@ -19,8 +19,9 @@ when the tip passes the end of the path (the projection is clamped at the end
 and the tip lies beyond its normal plane), when ``x >= target_depth``, or on a
 failure; each trajectory carries a :class:`Status`. Failures are judged on what
 the controller sees (a non-finite command, its tip outside the tube, the law's
-singularity) *and* on the true tip (outside the tube, or turned more than 90
-degrees from the path's tangent), since the estimate ``theta_hat`` can be
+singularity) *and* on the true tip (outside the tube, or turned past 90
+degrees from the insertion axis x, ``cos(theta) <= 0``, where the reduced
+model no longer advances in depth), since the estimate ``theta_hat`` can be
 wrong. A NaN anywhere (an imaging dropout, a NaN path leaf under ``jit``)
 makes the command NaN and the status ``nonfinite``; it is never absorbed. Row ``k`` of every output
 is the state at time ``k dt`` and the command computed from it; rows after a
@@ -49,7 +50,7 @@ from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.control import MIN_ALIGNMENT, MIN_TUBE, FLController, fl_omega
 from jneedle.frenet import _check_path, frame_from_geometry, project
-from jneedle.model import compensated_step, tip_direction
+from jneedle.model import compensated_step
 from jneedle.numerics import cast_floating
 from jneedle.paths import Path
 
@@ -71,7 +72,7 @@ class Status(enum.IntEnum):
     singular_controller = 3  #: tip direction (nearly) perpendicular to the path
     nonfinite = 4  #: a non-finite command or state
     tip_left_tube = 5  #: the true tip left the tube while the controller's view of it had not
-    tip_turned_back = 6  #: the true tip turned more than 90 degrees away from the path's tangent
+    tip_turned_back = 6  #: the true tip turned past 90 degrees from the insertion axis x (cos theta <= 0)
 
     @property
     def message(self) -> str:
@@ -168,10 +169,10 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         geometry = chained.geometry
         path_frame = frame_from_geometry(geometry)
         offset = q_hat[:3] - geometry.point
-        # The true tip against the path: its distance, its tube coordinate
-        # B = 1 - d.K and its alignment e.t with the path's tangent. Without
-        # noise the controller's closest point is the true one; with noise it
-        # is projected again (warm-started from the imaged one).
+        # The true tip against the path: its distance and its tube coordinate
+        # B = 1 - d.K. Without noise the controller's closest point is the
+        # true one; with noise it is projected again (warm-started from the
+        # imaged one).
         if noisy:
             true_u = project(path, q[:3], u, newton_steps=controller.newton_steps)
             true_geometry = path.geometry(true_u)
@@ -179,15 +180,14 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             distance = jnp.linalg.norm(true_offset)
             true_tube = 1 - jnp.dot(true_offset, true_geometry.curvature_vector)
         else:
-            true_geometry, distance, true_tube = geometry, chained.distance, chained.tube
-        true_alignment = jnp.dot(tip_direction(q), true_geometry.tangent)
+            distance, true_tube = chained.distance, chained.tube
 
         # Why this row is the last one, first reason wins: what the controller
         # sees, then what the true tip does (the estimate can be wrong).
         reached = ((u >= u_max) & (chained.along > 0)) | (q[0] >= target_depth)
         failure = jnp.select(
             [~jnp.isfinite(command.omega), chained.tube <= MIN_TUBE, chained.alignment <= MIN_ALIGNMENT,
-             ~(true_tube > MIN_TUBE), ~(true_alignment > 0)],
+             ~(true_tube > MIN_TUBE), ~(jnp.cos(q[4]) > 0)],
             [Status.nonfinite, Status.left_tube, Status.singular_controller, Status.tip_left_tube,
              Status.tip_turned_back], Status.ok)
         reason = jnp.where(failure != Status.ok, failure, jnp.where(reached, Status.reached_end, Status.ok))

@@ -229,8 +229,9 @@ def test_9_saved_rows_equal_the_full_run_with_noise():
 
 
 def test_11_a_tip_that_turns_back_stops_with_its_own_status():
-    # kappa = 1/mm: the true theta passes pi/2 in ~1.5 s while the controller's
-    # estimate (kappa_hat = 0.0022) still thinks it points along the line.
+    # kappa = 1/mm: the true theta passes pi/2 (the tip turns back from the
+    # insertion axis x) in ~1.5 s while the controller's estimate (kappa_hat =
+    # 0.0022) still thinks it points along the line.
     line = jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=140.0)
     trajectory = _run(path=line, kappa=1.0, num_steps=3000)
     assert int(trajectory.status) == Status.tip_turned_back
@@ -240,24 +241,26 @@ def test_11_a_tip_that_turns_back_stops_with_its_own_status():
 
 
 def test_11_a_true_tip_outside_the_tube_stops_even_when_the_image_is_on_the_path():
-    # An arc of radius 10 (tube: within 10 mm of its centre side). The needle,
-    # never rotated (a dead zone wider than any error), draws a circle of
-    # radius 5.004 mm that passes 8 um beside the arc's centre of curvature,
-    # where B = 1 - d.K = 8e-4 < MIN_TUBE. The imaging error is chosen so the
-    # controller sees the tip exactly on the path, with an estimate of theta
-    # that keeps its own view aligned: only the true tip is out of the tube.
-    arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=10.0, length=60.0)
-    kappa, steps = 1 / 5.004, 2000
-    q0 = jnp.array([0.0, 0, 0, 0, 1e-4])
+    # An arc of radius 20 mm bending toward +y from the origin; its tube is
+    # B = 1 - d.K > 0.001. The needle starts 0.5 mm before the arc's start and
+    # 0.1 mm below its centre of curvature (B = 0.005) and is never rotated (a
+    # dead zone wider than any error): its circle of radius 1.3 mm rises past
+    # y = 19.98 mm, where B = 0.001, while still before the start (cos theta
+    # > 0.9). The imaging error is chosen so the controller sees the tip
+    # exactly at its closest point on the path: only the true tip is out.
+    radius, kappa, steps = 20.0, 1 / 1.3, 100
+    arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=radius, length=60.0)
+    q0 = jnp.array([-0.5, radius - 0.1, 0, 0, 0.05])
     states = model.rollout_open_loop(q0, 1.0, jnp.zeros(steps), kappa, 0.01)
     closest = jax.vmap(lambda p: arc.point(jneedle.project(arc, p)))(states[:, :3])
-    controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.7 * kappa, dead_zone=1e3)
+    controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=kappa, dead_zone=1e3)
     trajectory = _run(path=arc, q0=q0, controller=controller, kappa=kappa, num_steps=steps,
-                      position_noise=closest - states[:, :3], theta0_hat=0.3)
+                      position_noise=closest - states[:, :3])
     assert int(trajectory.status) == Status.tip_left_tube
     last = int(trajectory.active.sum()) - 1
-    assert np.linalg.norm(trajectory.state[last, :3] - jnp.array([0.0, 10, 0])) < 0.011
-    assert trajectory.alignment[last] > 0.1  # the controller's own view was fine
+    assert trajectory.state[last, 1] >= radius * (1 - 1e-3) > trajectory.state[last - 1, 1]
+    assert np.cos(trajectory.state[last, 4]) > 0.9 and trajectory.alignment[last] > 0.9  # the controller saw no problem
+    np.testing.assert_allclose(trajectory.state[: last + 1], states[: last + 1], atol=1e-12)  # never rotated
 
 
 # ----------------------------------------------------------------------------- 12. float32 over long runs
