@@ -1,7 +1,9 @@
 """Tuning checkpoints: the optimizer's whole state on disk, bit for bit, written atomically.
 
 A checkpoint is one ``.npz`` file: every leaf of ``(params, opt_state,
-best_params)`` as an array of its own dtype (so a resumed run continues from
+best_params)`` as an array of its own dtype, named by its path
+(:func:`leaf_names`: ``params.gains.log_k1``, ``opt_state.1.0.mu.path``, ...;
+so a resumed run continues from
 exactly the same numbers and the same selection), plus a JSON header with the
 step, the loss and validation histories, the selected step and its objective,
 and a ``fingerprint`` of the run's configuration. :func:`load_checkpoint` rebuilds
@@ -28,9 +30,25 @@ import numpy as np
 
 from jneedle import io as _files
 
-__all__ = ["CheckpointError", "TuningState", "load_checkpoint", "save_checkpoint"]
+__all__ = ["CheckpointError", "TuningState", "leaf_names", "load_checkpoint", "save_checkpoint"]
 
-_FORMAT = "jneedle-tuning-checkpoint-v2"
+_FORMAT = "jneedle-tuning-checkpoint-v3"
+#: Earlier formats still read: v2 named its arrays leaf_0, leaf_1, ... (same order).
+_READABLE_FORMATS = ("jneedle-tuning-checkpoint-v2", _FORMAT)
+_PARTS = ("params", "opt_state", "best_params")
+
+
+def leaf_names(params: Any, opt_state: Any) -> list[str]:
+    """The name of each array of a checkpoint, in order: ``params.gains.log_k1``, ``opt_state.1.0.mu.path``, ...
+
+    The path of the leaf in ``(params, opt_state, best_params)``, so that a
+    checkpoint opened with NumPy (``np.load``) says what each array is.
+    """
+    names = []
+    for path, _ in jax.tree_util.tree_flatten_with_path((params, opt_state, params))[0]:
+        part, *rest = jax.tree_util.keystr(path, simple=True, separator=".").split(".")
+        names.append(".".join([_PARTS[int(part)], *rest]))
+    return names
 
 
 class CheckpointError(ValueError):
@@ -84,7 +102,7 @@ def save_checkpoint(filename: str | os.PathLike, state: TuningState, fingerprint
               "best_objective": objective, "tracks_best": state.best_params is not None,
               "validation": _files.json_safe(list(state.validation))}
     buffer = _io.BytesIO()
-    arrays = {f"leaf_{index}": np.asarray(leaf) for index, leaf in enumerate(leaves)}
+    arrays = dict(zip(leaf_names(state.params, state.opt_state), (np.asarray(leaf) for leaf in leaves)))
     np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
     # Through the module (not a copied name), so one patch of jneedle.io reaches every writer.
     _files.write_bytes_atomic(filename, buffer.getvalue())
@@ -126,7 +144,11 @@ def load_checkpoint(filename: str | os.PathLike, params_template: Any, opt_state
     template_leaves, treedef = jax.tree.flatten((params_template, opt_state_template, params_template))
     if header["num_leaves"] != len(template_leaves):
         raise CheckpointError(f"{source}: {header['num_leaves']} arrays, this run has {len(template_leaves)}.")
-    expected_names = {f"leaf_{index}" for index in range(len(template_leaves))}
+    if header["format"] == _FORMAT:
+        names = leaf_names(params_template, opt_state_template)
+    else:
+        names = [f"leaf_{index}" for index in range(len(template_leaves))]
+    expected_names = set(names)
     if set(arrays) != expected_names:
         missing, extra = sorted(expected_names - set(arrays)), sorted(set(arrays) - expected_names)
         raise CheckpointError(f"{source}: the arrays do not match the header (missing {missing or 'none'}, "
@@ -135,7 +157,7 @@ def load_checkpoint(filename: str | os.PathLike, params_template: Any, opt_state
         (params_template, opt_state_template, params_template))[0]]
     leaves = []
     for index, template in enumerate(template_leaves):
-        array = arrays[f"leaf_{index}"]
+        array = arrays[names[index]]
         expected = np.asarray(template)
         if array.shape != expected.shape or array.dtype != expected.dtype:
             raise CheckpointError(f"{source}: array {index} is {array.dtype}{list(array.shape)}, this run has "
@@ -175,7 +197,7 @@ def _check_header(header: Any, source: str) -> None:
     """Refuses a header whose fields have the wrong types or contradict each other (CheckpointError)."""
     if not isinstance(header, dict):
         raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (the header is not a JSON object).")
-    if header.get("format") != _FORMAT:
+    if header.get("format") not in _READABLE_FORMATS:
         raise CheckpointError(f"{source}: not a jneedle tuning checkpoint (format {header.get('format')!r}).")
     step = header.get("step")
     checks = (

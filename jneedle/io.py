@@ -13,7 +13,9 @@ import os
 import tempfile
 from typing import Any
 
-__all__ = ["json_safe", "write_bytes_atomic", "write_json_atomic"]
+import numpy as np
+
+__all__ = ["json_safe", "plain", "write_bytes_atomic", "write_json_atomic"]
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -42,6 +44,23 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
         os.fsync(directory)
     finally:
         os.close(directory)
+
+
+def plain(value: Any) -> Any:
+    """A number or array as a Python float or nested list, each float32 entry as its shortest decimal.
+
+    ``float(np.float32(0.5686103))`` is ``0.5686103105545044``: the float32
+    value written out in float64 digits, noise a user never typed. The
+    shortest decimal that reads back to the same float32 (``0.5686103``) is
+    what is stored instead; reading it in float32 gives the identical value.
+    """
+    array = np.asarray(value)
+    if array.dtype == np.float32:
+        # str() of a NumPy float32 scalar is its shortest round-trip decimal.
+        result = np.array([float(str(x)) for x in array.ravel()], dtype=float).reshape(array.shape)
+    else:
+        result = array.astype(float)
+    return result.item() if result.ndim == 0 else result.tolist()
 
 
 def json_safe(obj: Any) -> Any:

@@ -668,8 +668,9 @@ def load_scenario(filename: str | os.PathLike) -> TuningSetup:
 
 
 def _plain(value: Any) -> Any:
-    array = np.asarray(value, dtype=float)
-    return array.item() if array.ndim == 0 else array.tolist()
+    from jneedle.io import plain
+
+    return plain(value)
 
 
 def path_to_dict(path: Any) -> dict:

@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jneedle import _validate
+from jneedle import _validate, io
 from jneedle import evaluation as _evaluation
 from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
@@ -715,13 +715,14 @@ class Setup:
 def untuned_setup(problem: TuningProblem) -> Setup:
     """The scenario as given: its own path and gains."""
     scenario = problem.scenario
-    return Setup(scenario.path, float(scenario.k1), float(scenario.k2), "untuned")
+    return Setup(scenario.path, io.plain(scenario.k1), io.plain(scenario.k2), "untuned")
 
 
 def params_setup(problem: TuningProblem, params: dict[str, Any], label: str = "") -> Setup:
     """The :class:`Setup` of a parameter pytree."""
     gains = _gains(params)
-    return Setup(path_from_params(problem, params), float(gains["k1"]), float(gains["k2"]), label)
+    # Shortest decimals (io.plain): the same float32 values, without float64 noise in what is printed and stored.
+    return Setup(path_from_params(problem, params), io.plain(gains["k1"]), io.plain(gains["k2"]), label)
 
 
 def infeasibility(problem: TuningProblem, path: Path) -> str | None:

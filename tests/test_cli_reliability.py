@@ -396,9 +396,11 @@ CORRUPTIONS = {
     "one flipped byte": (_flip_byte, "cannot read"),
     "empty": (lambda f: open(f, "wb").close(), "cannot read"),
     "not a checkpoint": (lambda f: open(f, "wb").write(b"junk"), "cannot read"),
-    "a missing leaf": (lambda f: _rewrite(f, lambda arrays, header: arrays.pop("leaf_1")), "missing ['leaf_1']"),
+    "a missing leaf": (lambda f: _rewrite(f, lambda arrays, header: arrays.pop("params.gains.log_k2")),
+                       "missing ['params.gains.log_k2']"),
     "a NaN leaf": (lambda f: _rewrite(f, lambda arrays, header: arrays.update(
-        leaf_0=np.full_like(arrays["leaf_0"], np.nan))), "holds NaN or infinite values"),
+        **{"params.gains.log_k1": np.full_like(arrays["params.gains.log_k1"], np.nan)})),
+        "holds NaN or infinite values"),
     "a header of the wrong type": (lambda f: _rewrite(f, lambda arrays, header: header.update(step="3")),
                                    "`step` must be an int >= 0"),
 }

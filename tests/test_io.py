@@ -75,3 +75,16 @@ def test_json_is_strict_non_finite_becomes_null(tmp_path):
     text = filename.read_text()
     assert "Infinity" not in text and "NaN" not in text
     assert json.loads(text) == {"clearance": None, "rows": [1.0, None, [2, None]]}
+
+
+def test_plain_writes_float32_values_as_their_shortest_decimals():
+    import numpy as np
+
+    from jneedle import io as jio
+
+    value = np.float32(0.5686103)
+    assert float(value) == 0.5686103105545044 and jio.plain(value) == 0.5686103
+    assert np.float32(jio.plain(value)) == value  # reads back to the identical float32
+    assert jio.plain(np.array([20.000002, 1.0], np.float32)) == [20.000002, 1.0]
+    assert jio.plain(np.float64(0.5686103105545044)) == 0.5686103105545044  # float64 as it is
+    assert jio.plain(np.zeros((0, 3), np.float32)) == []
