@@ -80,7 +80,12 @@ def main() -> None:
         figure = plotting.plot_rollout(
             scenario.path, one, obstacles=scenario.obstacles, omega_max=float(scenario.omega_max),
             title=f"{name}: k1={float(scenario.k1):g} /mm^2, k2={float(scenario.k2):g} /mm, "
-                  f"RMSE {float(summary.rmse[member]):.3f} mm")
+                  f"RMSE {float(summary.rmse[member]):.3f} mm",
+            member=f"ensemble member {member} of {args.ensemble} (median RMSE)",
+            numbers={"k1": float(scenario.k1), "k2": float(scenario.k2),
+                     **{key: float(getattr(summary, key)[member]) for key in
+                        ("rmse", "max_abs_e_y", "max_abs_e_z", "target_error", "clearance", "saturated_fraction")},
+                     "ensemble median RMSE (mm)": median(summary.rmse)})
         figure.savefig(os.path.join(args.out, f"fig4_{name}.png"), dpi=110)
         matplotlib.pyplot.close(figure)
 
