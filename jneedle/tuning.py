@@ -49,6 +49,7 @@ import dataclasses
 import functools
 import math
 import re
+import time
 import warnings
 from typing import Any, Callable
 
@@ -982,8 +983,10 @@ def validation_fn(problem: TuningProblem, validation_needles: dict[str, Any]) ->
 
 
 def held_out_test(problem: TuningProblem, state: TuningState, key: jax.Array, batch: int,
-                  keep_every: int = 0) -> dict[str, Any]:
+                  keep_every: int = 0, progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
     """The untuned scenario and the selected setup on the same ``batch`` test needles, compared paired.
+
+    ``progress(label, seconds)``, if given, is called after each setup's batch.
 
     Returns:
         dict with ``untuned`` and ``tuned`` (:class:`~jneedle.evaluation.Outcomes`),
@@ -992,8 +995,13 @@ def held_out_test(problem: TuningProblem, state: TuningState, key: jax.Array, ba
         ``keep_every``, the thinned ``trajectories`` of both.
     """
     untuned, selected = untuned_setup(problem), selected_setup(problem, state)
-    before, before_trajectories = evaluate(problem, untuned, key, batch, keep_every)
-    after, after_trajectories = evaluate(problem, selected, key, batch, keep_every)
+    results = []
+    for setup in (untuned, selected):
+        started = time.perf_counter()
+        results.append(evaluate(problem, setup, key, batch, keep_every))
+        if progress is not None:
+            progress(setup.label, time.perf_counter() - started)
+    (before, before_trajectories), (after, after_trajectories) = results
     return {"untuned": before, "tuned": after, "selected": selected,
             "summary": {"untuned": _evaluation.summarize(before), "tuned": _evaluation.summarize(after)},
             "comparison": _evaluation.compare(before, after),

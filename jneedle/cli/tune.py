@@ -364,8 +364,10 @@ _TERMS = (("tracking", "w_tracking"), ("target", "w_target"), ("clearance", "w_c
           ("saturation", "w_saturation"), ("curvature", "w_curvature"))
 
 
-def progress_line(state, metrics, steps, elapsed, per_step) -> str:
-    eta = f"{(steps - state.step) * per_step:.0f} s" if per_step else "?"
+def progress_line(state, metrics, steps, elapsed, per_step, after_training=0.0) -> str:
+    """One step's line; the ETA is the remaining steps at ``per_step`` s plus ``after_training`` s
+    (the remaining validations and the held-out test, estimated from the validations so far)."""
+    eta = f"{(steps - state.step) * per_step + after_training:.0f} s" if per_step else "?"
     terms = " + ".join(f"{label} {metrics[key]:.3g}" for label, key in _TERMS if key in metrics)
     alpha = f" alpha {metrics['alpha']:.2f}" if "alpha" in metrics else ""
     return (f"step {state.step:4d}/{steps} loss {metrics['loss']:.4g} = {terms} | |grad| {metrics['grad_norm']:.2e}"
@@ -512,6 +514,7 @@ def _run(args, interrupts: Interrupts) -> int:
     timing = {"first_step_s": None}
     last = [time.perf_counter()]
     per_step = [0.0]
+    validation_s = [None]  # seconds of one validation (running mean), for the ETA
 
     def report(state, metrics):
         now = time.perf_counter()
@@ -521,11 +524,27 @@ def _run(args, interrupts: Interrupts) -> int:
         else:
             per_step[0] = duration if per_step[0] == 0 else 0.8 * per_step[0] + 0.2 * duration
         if state.step % args.print_every == 0 or state.step == args.steps:
-            print(progress_line(state, metrics, args.steps, now - started, per_step[0]), flush=True)
+            print(progress_line(state, metrics, args.steps, now - started, per_step[0],
+                                after_training(state.step)), flush=True)
+
+    def after_training(step):
+        """Seconds still to come besides the steps: validations, and the test (two setups, test_batch needles)."""
+        if validation_s[0] is None:
+            return 0.0
+        every = args.validate_every  # validations at multiples of every, and after the last step
+        remaining = args.steps // every - step // every + (args.steps % every != 0)
+        return validation_s[0] * (remaining + 2 * args.test_batch / args.val_batch)
 
     def report_validation(state, record):
+        now = time.perf_counter()
+        if state.step > 0:  # the first validations include their compilation
+            duration = now - last[0]
+            validation_s[0] = duration if validation_s[0] is None else 0.8 * validation_s[0] + 0.2 * duration
         print(validation_line(state, record), flush=True)
         last[0] = time.perf_counter()
+
+    def report_test(label, seconds):
+        print(f"  tested {label} on {args.test_batch} needles in {seconds:.0f} s", flush=True)
 
     def partial_result(state, selection, **extra):
         """result.json of a run that returns nothing: why, its validations and losses."""
@@ -573,7 +592,7 @@ def _run(args, interrupts: Interrupts) -> int:
           f"{state.validation[0]['objective']:.5g}); testing both on {args.test_batch} held-out needles ...",
           flush=True)
     keep = 0 if args.no_plots else max(1, scenario.num_steps // 2000)  # rows kept for the figures
-    test = tuning.held_out_test(problem, state, test_key, args.test_batch, keep)
+    test = tuning.held_out_test(problem, state, test_key, args.test_batch, keep, progress=report_test)
     untuned, comparison = tuning.untuned_setup(problem), test["comparison"]
     tuned_scenario = scenario_file.scenario_to_dict(
         dataclasses.replace(scenario, name=f"{scenario.name}-tuned", path=selected.path, k1=selected.k1,
@@ -602,7 +621,7 @@ def _run(args, interrupts: Interrupts) -> int:
     if not args.no_plots:
         print("plotting ...", flush=True)
         _plots(out, scenario, untuned, selected, state, test["trajectories"]["untuned"],
-               test["trajectories"]["tuned"])
+               test["trajectories"]["tuned"], test["summary"], float(weights.margin))
     print(f"\nheld-out test batch of {args.test_batch} needles (mm), exact law:")
     print(f"{'':9s} {'objective':>10s} {'target':>8s} {'RMSE':>8s} {'min clear':>9s} {'reached':>8s} "
           f"{'collided':>8s} {'margin!':>8s} {'success':>8s}")
@@ -625,25 +644,34 @@ def _describe(setup) -> dict:
     return {"k1": setup.k1, "k2": setup.k2, "path": scenario_file.path_to_dict(setup.path)}
 
 
-def _plots(out, scenario, untuned, selected, state, before_trajectories, after_trajectories, shown=32) -> None:
+#: The test summary's numbers printed on paths.png, per setup.
+_FIGURE_NUMBERS = ("objective_mean", "rmse_mean", "target_error_mean", "target_error_worst", "clearance_min",
+                   "success_rate", "margin_violated_rate", "collided_rate")
+
+
+def _plots(out, scenario, untuned, selected, state, before_trajectories, after_trajectories, summaries, margin,
+           shown=32) -> None:
+    """paths.png (every test needle in the distance bands, ``shown`` of them drawn) and loss.png."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import jax
     import matplotlib.pyplot as plt
 
     from jneedle import io, plotting
 
-    first = lambda trajectories: jax.tree.map(lambda x: x[:shown], trajectories)  # noqa: E731
+    labels = ("untuned", f"tuned ({selected.label})")
+    numbers = {label: dict({"k1": setup.k1, "k2": setup.k2}, **{key: summary[key] for key in _FIGURE_NUMBERS})
+               for label, setup, summary in zip(labels, (untuned, selected),
+                                                 (summaries["untuned"], summaries["tuned"]))}
+    needles = summaries["untuned"]["needles"]
     figures = {
         "paths.png": plotting.plot_tuning(
-            [("untuned", untuned.path, first(before_trajectories)),
-             (f"tuned ({selected.label})", selected.path, first(after_trajectories))],
-            obstacles=scenario.obstacles, target=scenario.target,
-            title=f"{scenario.name}: {shown} held-out test needles before and after tuning"),
-        "loss.png": plotting.plot_loss_history(
-            state.history, [key for _, key in _TERMS if state.history and key in state.history[0]],
-            title="training loss and its weighted terms"),
+            [(labels[0], untuned.path, before_trajectories), (labels[1], selected.path, after_trajectories)],
+            obstacles=scenario.obstacles, target=scenario.target, margin=margin, numbers=numbers,
+            max_needles=shown, title=f"{scenario.name}: {needles} held-out test needles ({min(shown, needles)} "
+                                     f"drawn) before and after tuning"),
+        "loss.png": plotting.plot_loss_history(state.history, validation=state.validation,
+                                               title="training loss and its weighted terms"),
     }
     for name, figure in figures.items():
         import io as _io
