@@ -2,7 +2,7 @@
 
 Both baselines follow the helix scenario of the paper (scenario 3): the
 closed-form helix geometry, the warm-started safeguarded Newton projection,
-the closed-form a11/a12 of EQUATIONS.md, the guarded FL law with hard
+the closed-form a11/a12 of docs/equations.md sec. 5, the guarded FL law with hard
 saturation and the exact zero-order-hold step: the discretization of
 :func:`jneedle.simulate` with ``lie_derivatives="closed_form"``, written
 independently (no jneedle code is called), so that it also checks the library.

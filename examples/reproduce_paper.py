@@ -1,7 +1,7 @@
 """Reproduces the paper's three scenarios: Table I side by side and Fig. 4-style plots.
 
 Each scenario starts exactly on its path, where the FL law is a 0/0 and the
-closed loop is chaotic; following EQUATIONS.md, each figure is the median (and
+closed loop is chaotic; following docs/equations.md sec. 10, each figure is the median (and
 range) over an ensemble of starts perturbed by 1e-10 (mm, rad), one batched
 ``vmap`` call per scenario.
 

@@ -3,7 +3,7 @@
 Implements the reduced-order model, Frenet-Serret path-following transform and
 feedback-linearization controller of "Feedback-Linearization-based 3D Needle
 Steering in a Frenet-Serret Frame Using a Reduced Order Bicycle Model", with
-the corrections of ``shared/design/EQUATIONS.md``.
+the corrections of ``docs/equations.md`` (in the repository; sec. 7 lists what the paper printed).
 
 Modules: :mod:`jneedle.model` (eq. 1-6), :mod:`jneedle.paths` (desired paths
 and their geometry), :mod:`jneedle.frenet` (closest-point projection and path

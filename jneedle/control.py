@@ -1,7 +1,7 @@
 r"""Chained form and feedback-linearization (FL) steering law (paper eq. 12-17).
 
 With the tip ``p``, its closest path point ``P(s*)`` and ``d = p - P(s*)``, the
-chained coordinates and inputs are (EQUATIONS.md sec. 3, frame-free form)
+chained coordinates and inputs are (docs/equations.md sec. 4-6, frame-free form)
 
     z1 = s,   z2 = |d|^2 / 2,   z3 = dz2/ds = A B / C,
     u1 = ds/dt = v C / B,   u2 = dz3/dt = a11 omega + a12,
@@ -21,7 +21,7 @@ fields ``g2 = (0, 0, 0, 1, 0)`` (rotation) and ``g1 = (e, 0, kappa_hat)``
 (insertion, with the controller's curvature estimate): ``a11 = L_g2 z3``,
 ``a12 = v L_g1 z3``. Two implementations, tested to agree:
 
-* ``"closed_form"`` (default): the frame-free formulas of EQUATIONS.md, with
+* ``"closed_form"`` (default): the frame-free formulas of docs/equations.md sec. 5, with
   ``e_th = de/dtheta``, ``e_ph = de/dphi``, ``S2 = |e x t|^2`` and
   ``K_s = dK/ds``:
 
@@ -54,7 +54,7 @@ gradient-based tuning; ``"none"``: the raw quotient (0 where ``a11 = 0``).
 ``omega_max`` at ``|d| = drill_radius``, so the needle does not spin at full
 speed while it is on the path.
 
-Reference: paper sec. IV, eq. (12)-(17); EQUATIONS.md sec. 3.
+Reference: paper sec. IV, eq. (12)-(17); docs/equations.md sec. 4-7.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ vanishes only at isolated points (a planar S-shaped Bezier) keeps the Frenet
 frame, whose normal flips sign there; the frame-free quantities ``|d|``, ``z2``
 and ``z3`` do not depend on this choice.
 
-**Errors (paper eq. 8-11, EQUATIONS.md sec. 2).** With ``p = P(s) + dn n + db b``
+**Errors (paper eq. 8-11, docs/equations.md sec. 3).** With ``p = P(s) + dn n + db b``
 and the needle orientation ``R_N = Rx(phi) Rz(theta)`` (eq. 2),
 
     F_R_N = [t n b]^T R_N = Rz(theta_e) Ry(psi_e) Rx(phi_e)          (yaw-pitch-roll)
@@ -29,7 +29,7 @@ and the needle orientation ``R_N = Rx(phi) Rz(theta)`` (eq. 2),
     phi_e = atan2(F_R_N[2,1], F_R_N[2,2]).
 
 Along the needle's motion these obey eq. (11a-c) as printed and the corrected
-(11d-f) of EQUATIONS.md; the tests check them against finite differences.
+(11d-f) of docs/equations.md sec. 3 and 7; the tests check them against finite differences.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 r"""Tracking metrics of a closed-loop :class:`~jneedle.closed_loop.Trajectory` (paper Table I).
 
-Definitions (EQUATIONS.md sec. 4):
+Definitions (docs/equations.md sec. 10):
 
 * ``e_y``, ``e_z``: lateral deviation of the tip from the path *at the same
   depth* x: ``y - y_path(x)``, ``z - z_path(x)``, where ``P(u_x)`` is the path

@@ -26,7 +26,7 @@ is the NaN-safe ``sin(x)/x`` of :mod:`jneedle.numerics`. It is exact for any
 ``h`` (negative too), so accuracy does not depend on ``dt``.
 
 **Invariant.** ``d/dt sin(theta) = kappa v cos(theta) = kappa x'``, so
-``sin(theta) - kappa x`` is constant on every trajectory (EQUATIONS.md, sec. 1):
+``sin(theta) - kappa x`` is constant on every trajectory (docs/equations.md, sec. 2):
 the exact step preserves it to round-off.
 
 Reference: "Feedback-Linearization-based 3D Needle Steering in a Frenet-Serret

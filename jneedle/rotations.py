@@ -2,7 +2,7 @@
 
 ``rot_x(a) @ v`` rotates ``v`` by angle ``a`` (rad, right-handed) about the x
 axis, and likewise for y and z. The needle orientation of the paper's eq. (2)
-is ``rot_x(phi) @ rot_z(theta)``; the path-relative orientation of EQUATIONS.md
+is ``rot_x(phi) @ rot_z(theta)``; the path-relative orientation of docs/equations.md sec. 3
 is ``rot_z(theta_e) @ rot_y(psi_e) @ rot_x(phi_e)``.
 """
 

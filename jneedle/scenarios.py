@@ -1,6 +1,6 @@
 r"""The paper's three simulated scenarios (sec. V, Table I), made precise.
 
-Common settings (EQUATIONS.md sec. 4): plant curvature ``kappa = 0.002`` /mm
+Common settings (docs/equations.md sec. 10): plant curvature ``kappa = 0.002`` /mm
 (an 18G brachytherapy needle), controller estimate ``kappa_hat = 1.1 kappa``
 (the paper's "10% error"), ``omega_max = 10`` rad/s, entry at the origin,
 insertion along +x, ``phi0 = 0``. Choices the paper leaves open, ours:
@@ -27,7 +27,7 @@ depth, from the invariant: ``L = (asin(sin(theta0) + kappa x) - theta0) / kappa`
 plus 10 %; trajectories stop at the path end.
 
 Each scenario starts exactly on its path, where ``a11 = a12 = 0`` and the
-closed loop is chaotic (EQUATIONS.md): report Table I figures as the median
+closed loop is chaotic (docs/equations.md sec. 10): report Table I figures as the median
 over a small ensemble of starts perturbed by ~1e-10 (:func:`perturbed_starts`).
 """
 
@@ -251,7 +251,7 @@ class TurningLimit:
     def message(self) -> str:
         return (f"the path cannot be followed from depth x = {self.depth:.4g} mm (u = {self.u:.4g}): its tangent "
                 f"makes {self.path_angle:.4g} rad with the x axis, more than the needle's {self.needle_angle:.4g} "
-                f"rad there (sin(theta) - kappa x is constant along every trajectory, EQUATIONS.md sec. 1; "
+                f"rad there (sin(theta) - kappa x is constant along every trajectory, docs/equations.md sec. 2; "
                 f"rotation only spins the heading about the x axis), so the tracking error will grow there")
 
 
@@ -265,7 +265,7 @@ def turning_limit(path: Path, q0: Any, kappa: float, num_samples: int = 513,
                   tolerance: float = 1e-6) -> TurningLimit | None:
     """The first point where ``path`` turns beyond the reduced model's reach, or None.
 
-    Along every trajectory ``sin(theta) - kappa x`` is constant (EQUATIONS.md):
+    Along every trajectory ``sin(theta) - kappa x`` is constant (docs/equations.md sec. 2):
     at depth ``x`` the needle's angle to the x axis is ``theta(x) = asin(sin
     theta0 + kappa (x - x0))``, whatever the rotation does. A needle can follow
     a smaller angle on average, by spinning, but never a larger one. The path is

@@ -2,7 +2,7 @@
 
 References independent of the control module:
 
-* ``z2, z3, u1`` by the *frame-based* eq. (13) / (11a) of EQUATIONS.md, from
+* ``z2, z3, u1`` by the *frame-based* eq. (13) / (11a) of docs/equations.md sec. 3, from
   ``frenet.path_errors`` (dn, db, theta_e, psi_e) and the frame curvature,
   not from the frame-free ``A B / C`` the library uses;
 * ``a11 = L_g2 z3`` and ``a12 = v L_g1 z3`` by central finite differences

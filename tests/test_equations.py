@@ -1017,6 +1017,35 @@ def test_sec9_one_control_period_of_simulate():
 
 
 # --------------------------------------------------------------------------------------
+# 10. The paper's scenarios and Table I
+# --------------------------------------------------------------------------------------
+
+
+def test_sec10_scenario_geometry_and_step_count():
+    """Section 10: the obstacle arc's tangent and sagitta, the helix radius and torsion, and num_steps from the invariant."""
+    from jneedle import scenarios
+
+    obstacle, helix = scenarios.obstacle(), scenarios.helix()
+    np.testing.assert_allclose(float(obstacle.q0[4]), math.asin(70 / 130), rtol=1e-12)
+    sagitta = np.max(np.asarray(jax.vmap(obstacle.path.point)(jnp.linspace(0.0, float(obstacle.path.length), 20001)))[:, 1])
+    np.testing.assert_allclose(sagitta, 130 - math.sqrt(130**2 - 70**2), rtol=1e-6)
+    np.testing.assert_allclose(math.asin(math.sin(math.asin(70 / 130)) + 0.002 * 140), 0.96, atol=5e-3)
+    geometry = helix.path.geometry(jnp.asarray(10.0))
+    np.testing.assert_allclose(float(geometry.curvature), 1 / 600, rtol=1e-10)
+    np.testing.assert_allclose(float(geometry.torsion), (1 / 600) / math.tan(0.1), rtol=1e-10)
+    # a helix of curvature c and torsion tau has radius c / (c^2 + tau^2) = sin^2(alpha) / c
+    c, tau = float(geometry.curvature), float(geometry.torsion)
+    np.testing.assert_allclose(c / (c * c + tau * tau), math.sin(0.1) ** 2 * 600, rtol=1e-9)
+    np.testing.assert_allclose(math.sin(0.1) ** 2 * 600, 5.98, atol=5e-3)
+    np.testing.assert_allclose(float(geometry.tangent[0]), math.cos(0.1), rtol=1e-10)  # at alpha to the +x axis
+    for scenario in scenarios.paper_scenarios().values():
+        theta0 = float(scenario.q0[4])
+        length = (math.asin(math.sin(theta0) + scenario.kappa * float(scenario.target[0])) - theta0) / scenario.kappa
+        assert scenario.num_steps == math.ceil(1.1 * length / (scenario.v * scenario.dt))
+        assert scenario.kappa == 0.002 and scenario.kappa_hat == pytest.approx(1.1 * 0.002) and scenario.omega_max == 10
+
+
+# --------------------------------------------------------------------------------------
 # The page and the tests stay in step
 # --------------------------------------------------------------------------------------
 

@@ -628,7 +628,7 @@ def test_round_trip_position_and_orientation(name, rng):
         np.testing.assert_allclose(np.asarray(model.rotation_matrix(q[3], q[4])), r_needle, atol=1e-15)
         assert np.abs(r_back - r_needle).max() <= 1e-9
         _record("round-trip rotation error", np.abs(r_back - r_needle).max())
-        # Angles in their principal ranges (yaw-pitch-roll convention of EQUATIONS.md).
+        # Angles in their principal ranges (yaw-pitch-roll convention of docs/equations.md sec. 3).
         assert abs(err.psi_e) <= math.pi / 2 and abs(err.theta_e) <= math.pi and abs(err.phi_e) <= math.pi
         assert abs(err.theta_e) < 0.6 and abs(err.psi_e) < 0.6
 
@@ -747,7 +747,7 @@ def test_frame_orthonormal_right_handed_and_matches_reference(name, rng):
 
 def test_helix_scenario_geometry():
     path, ref = _make("helix")
-    # EQUATIONS.md sec. 4: helix radius sin^2(alpha)/c, torsion c cot(alpha), tangent at alpha to +x.
+    # docs/equations.md sec. 10: helix radius sin^2(alpha)/c, torsion c cot(alpha), tangent at alpha to +x.
     np.testing.assert_allclose(ref.r, math.sin(0.1) ** 2 * 600, rtol=1e-14)
     fr = _frame_np(path, 50.0)
     np.testing.assert_allclose(fr.torsion, (1 / 600) / math.tan(0.1), rtol=1e-10)

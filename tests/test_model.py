@@ -561,7 +561,7 @@ def test_rotation_matrix_batched(rng):
 
 
 def test_velocity_is_along_tip_direction_and_body_rates():
-    """p' = v e and R' = R [W]x with W = (omega cos th, -omega sin th, kappa v) (EQUATIONS.md sec. 1)."""
+    """p' = v e and R' = R [W]x with W = (omega cos th, -omega sin th, kappa v) (docs/equations.md sec. 1)."""
     q = jnp.array([1.0, -2.0, 0.5, 0.8, 0.3])
     v, omega, kappa = 2.0, 3.0, 0.02
     qdot = np.asarray(model.dynamics(q, v, omega, kappa))

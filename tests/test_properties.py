@@ -87,7 +87,7 @@ def test_random_setups_give_finite_trajectories_with_the_invariant(kind, data):
     for name in ("state", "omega", "u", "distance", "z2", "z3", "a11", "a12"):
         assert np.all(np.isfinite(np.asarray(getattr(trajectory, name))[active])), name
     assert np.all(np.abs(np.asarray(trajectory.omega)) <= float(controller.omega_max) + 1e-12)
-    # sin(theta) - kappa x is constant along every trajectory (EQUATIONS.md sec. 1).
+    # sin(theta) - kappa x is constant along every trajectory (docs/equations.md sec. 2).
     states = np.asarray(trajectory.state)
     invariant = np.sin(states[:, 4]) - kappa * states[:, 0]
     np.testing.assert_allclose(invariant, invariant[0], rtol=0, atol=1e-9)

@@ -45,7 +45,7 @@ def _x_line(length=150.0):
 
 
 def _obstacle_arc():
-    """The obstacle scenario's arc, built here from the numbers of EQUATIONS.md sec. 4."""
+    """The obstacle scenario's arc, built here from the numbers of docs/equations.md sec. 10."""
     radius, angle = 130.0, math.asin(70.0 / 130.0)
     return paths.Arc(start=[0.0, 0.0, 0.0], tangent=[math.cos(angle), math.sin(angle), 0.0], bend=[0.0, -1.0, 0.0],
                      radius=radius, length=2 * radius * angle)
@@ -179,7 +179,7 @@ def test_recorded_states_follow_the_exact_model(offset_runs, name):
     np.testing.assert_allclose(trajectory.time, k * DT, rtol=1e-14)
     np.testing.assert_allclose(state[:, 4], float(q0[4]) + KAPPA * V * DT * k, atol=1e-12)
     np.testing.assert_allclose(np.diff(state[:, 3]), omega[:-1] * DT, atol=1e-12)
-    # the holonomic invariant (EQUATIONS.md sec. 1)
+    # the holonomic invariant (docs/equations.md sec. 2)
     invariant = np.sin(state[:, 4]) - KAPPA * state[:, 0]
     assert np.max(np.abs(invariant - invariant[0])) < 1e-10
     # the controller's estimate: imaged position (no noise) and theta_hat = theta0 + kappa_hat v t
