@@ -50,3 +50,20 @@ def test_scenario_run_takes_overrides_of_its_own_settings():
     scenario = scenarios.tuning_scenarios()["two_obstacles"]
     trajectory = scenario.run(num_steps=30, save_every=10)
     assert trajectory.state.shape == (4, 5)
+
+
+def test_console_scripts_point_at_the_programs_the_checkout_scripts_run():
+    import importlib
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    text = (root / "pyproject.toml").read_text()
+    scripts = dict(re.findall(r'^(jneedle-[a-z]+) = "([\w.:]+)"$', text, flags=re.MULTILINE))
+    assert scripts == {"jneedle-tune": "jneedle.cli.tune:main", "jneedle-reproduce": "jneedle.cli.reproduce:main"}
+    for target in scripts.values():
+        module, function = target.split(":")
+        assert callable(getattr(importlib.import_module(module), function))
+    for shim, module in (("tuning/optimize_gains.py", "jneedle.cli.tune"),
+                         ("examples/reproduce_paper.py", "jneedle.cli.reproduce")):
+        assert f"from {module} import main" in (root / shim).read_text()
