@@ -28,15 +28,8 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 from jneedle import control, frenet, model, paths
+from _reference import fast_jit  # noqa: E402
 
-# The tests run small programs once: cheap XLA compilation (no LLVM optimization;
-# IEEE semantics are unchanged) roughly halves the time of this file.
-_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-try:
-    jax.jit(lambda x: x + 1, compiler_options=_FAST_COMPILE)(1.0)
-except Exception:  # an XLA without these options
-    _FAST_COMPILE = {}
-_jit = functools.partial(jax.jit, compiler_options=_FAST_COMPILE)
 
 V = 1.5  # insertion speed, mm/s
 K1, K2, KAPPA_HAT = 0.04, 0.4, 0.0125  # 1/mm^2, 1/mm, 1/mm
@@ -90,7 +83,7 @@ def _heading(phi, theta):
 
 @functools.lru_cache(maxsize=None)
 def _points_fn():
-    return _jit(jax.vmap(lambda path, u: path.point(u), in_axes=(None, 0)))
+    return fast_jit(jax.vmap(lambda path, u: path.point(u), in_axes=(None, 0)))
 
 
 def _random_states(path, rng, num, max_angle=0.6, offsets=(0.5, 10.0), theta_range=(0.05, 1.2)):
@@ -121,7 +114,7 @@ def _random_states(path, rng, num, max_angle=0.6, offsets=(0.5, 10.0), theta_ran
     raise AssertionError("could not draw the states")
 
 
-_project_batch = _jit(jax.vmap(lambda path, p: frenet.project(path, p), in_axes=(None, 0)))
+_project_batch = fast_jit(jax.vmap(lambda path, p: frenet.project(path, p), in_axes=(None, 0)))
 
 
 def _tree_finite(tree):
@@ -172,7 +165,7 @@ def _library(path, q, u, v, lie):
     return control.fl_omega(path, q, u, ctrl, v)
 
 
-@_jit
+@fast_jit
 def _all_numbers(path, states, us):
     def one(q, u):
         ref = _fd_reference(path, q, u, V, KAPPA_HAT, K1, K2)
@@ -375,7 +368,7 @@ def _guard_fn(lie, saturation, batched_paths):
     """jit(vmap(grad)) of omega w.r.t. path, q, k1, k2 and kappa_hat."""
     f = functools.partial(_omega_and_commands, lie=lie, saturation=saturation)
     grad = jax.grad(f, argnums=(0, 1, 2, 3, 4), has_aux=True)
-    return _jit(jax.vmap(grad, in_axes=(0 if batched_paths else None, 0, None, None, None)))
+    return fast_jit(jax.vmap(grad, in_axes=(0 if batched_paths else None, 0, None, None, None)))
 
 
 def _check_guard_results(cmd):
@@ -474,7 +467,7 @@ def test_saturate_formulas(omega, omega_max):
 
 
 def test_saturate_smooth_gradient_is_finite_everywhere():
-    grad = _jit(jax.vmap(jax.grad(lambda w: control.saturate(w, OMEGA_MAX, "smooth"))))
+    grad = fast_jit(jax.vmap(jax.grad(lambda w: control.saturate(w, OMEGA_MAX, "smooth"))))
     omegas = jnp.asarray([0.0, 1e-300, 3.0, -25.0, 1e3, -1e6, 1e30, -1e300, 1.7e308])
     g = np.asarray(grad(omegas))
     assert np.all(np.isfinite(g))
@@ -493,7 +486,7 @@ def test_fl_omega_smooth_is_differentiable_in_gains():
         return control.fl_omega(path, q, u, ctrl, V)
 
     f = jax.jit(lambda k1, k2: command(k1, k2).omega)  # check_grads nests it: no compiler_options
-    cmd = _jit(command)(K1, K2)
+    cmd = fast_jit(command)(K1, K2)
     # Not beyond the flat part of tanh: the derivative is the one of the quotient.
     assert 1e-3 < abs(float(cmd.omega_raw)) / OMEGA_MAX < 5
     check_grads(f, (K1, K2), order=1, modes=("fwd", "rev"))
@@ -533,7 +526,7 @@ def _drill_commands(path, q):
     )
 
 
-_drill_batch = _jit(jax.vmap(_drill_commands, in_axes=(None, 0)))
+_drill_batch = fast_jit(jax.vmap(_drill_commands, in_axes=(None, 0)))
 
 
 def test_drilling_limit():
@@ -621,8 +614,8 @@ def test_jit_and_vmap_match_plain_calls(rng):
     # closed form: plain (eager) calls, jit and jit(vmap).
     ctrl = control.FLController(K1, K2, KAPPA_HAT, saturation="hard", lie_derivatives="closed_form")
     plain = [control.fl_omega(path, q, u, ctrl, V) for q, u in zip(states, us)]
-    jitted = _jit(control.fl_omega)
-    batched = _jit(jax.vmap(control.fl_omega, in_axes=(None, 0, 0, None, None)))(path, states, us, ctrl, V)
+    jitted = fast_jit(control.fl_omega)
+    batched = fast_jit(jax.vmap(control.fl_omega, in_axes=(None, 0, 0, None, None)))(path, states, us, ctrl, V)
     for k, (q, u) in enumerate(zip(states, us)):
         one = jitted(path, q, u, ctrl, V)
         for field in fields:
@@ -662,7 +655,7 @@ def test_float32_smoke():
     q64 = _random_states(path64, np.random.default_rng(3), 1, offsets=(3.0, 5.0))[0]
     q32 = jnp.asarray(q64, f32)
     q64 = jnp.asarray(np.asarray(q32, np.float64))  # the same state in both precisions
-    fn = _jit(_both_modes)
+    fn = fast_jit(_both_modes)
     out32, out64 = fn(path32, q32), fn(path64, q64)
     for leaf in jax.tree_util.tree_leaves(out32):
         assert leaf.dtype == f32

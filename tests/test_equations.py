@@ -30,14 +30,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jneedle import closed_loop, control, frenet, model, paths
+from _reference import rx, ry, rz, fast_jit  # noqa: E402
 
-# Cheap XLA compilation (IEEE semantics unchanged): these tests run small programs once.
-_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-try:
-    jax.jit(lambda x: x + 1, compiler_options=_FAST_COMPILE)(1.0)
-except Exception:  # an XLA without these options
-    _FAST_COMPILE = {}
-_jit = functools.partial(jax.jit, compiler_options=_FAST_COMPILE)
 
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "equations.md"
 
@@ -84,19 +78,6 @@ def _heading(phi, theta):
     return np.array([math.cos(theta), math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi)])
 
 
-def _rx(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _tangent_fd(path, u):
@@ -178,7 +159,7 @@ def _probe_one(path, q, omegas, kappas, v):
     return jax.vmap(lambda qq: _at(path, qq, u0, v, KAPPA_HAT))(perturbed)
 
 
-_probe_batch = _jit(jax.vmap(_probe_one, in_axes=(None, 0, 0, None, None)))
+_probe_batch = fast_jit(jax.vmap(_probe_one, in_axes=(None, 0, 0, None, None)))
 
 
 def _probe_rates(values, omegas):
@@ -264,9 +245,9 @@ def _rhs_numpy(v, omega_of_t, kappa):
     return rhs
 
 
-_dynamics_batch = _jit(jax.vmap(model.dynamics))
-_step_batch = _jit(jax.vmap(model.step))
-_rotation_batch = _jit(jax.vmap(model.rotation_matrix))
+_dynamics_batch = fast_jit(jax.vmap(model.dynamics))
+_step_batch = fast_jit(jax.vmap(model.step))
+_rotation_batch = fast_jit(jax.vmap(model.rotation_matrix))
 
 
 def _random_model_inputs(rng, num):
@@ -286,7 +267,7 @@ def test_sec1_tip_frame_and_kinematics_match_the_closed_forms():
         st, ct, sp, cp = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
         printed_eq2 = np.array([[ct, -st, 0.0], [cp * st, cp * ct, -sp], [sp * st, sp * ct, cp]])
         np.testing.assert_allclose(rotation, printed_eq2, atol=1e-15)
-        np.testing.assert_allclose(rotation, _rx(phi) @ _rz(theta), atol=1e-15)
+        np.testing.assert_allclose(rotation, rx(phi) @ rz(theta), atol=1e-15)
         # e_th = de/dtheta = R_N e2 and e_ph = de/dphi = sin(theta) R_N e3 (central differences)
         e_th = (_heading(phi, theta + 1e-6) - _heading(phi, theta - 1e-6)) / 2e-6
         e_ph = (_heading(phi + 1e-6, theta) - _heading(phi - 1e-6, theta)) / 2e-6
@@ -304,7 +285,7 @@ def test_sec1_body_angular_velocity_matches_finite_differences_of_the_rotation()
     h = 1e-5
     for q, v, w, kappa in zip(qs, vs, omegas, kappas):
         def rotation(t):
-            return _rx(q[3] + w * t) @ _rz(q[4] + kappa * v * t)  # phi, theta of eq. (6) at time t
+            return rx(q[3] + w * t) @ rz(q[4] + kappa * v * t)  # phi, theta of eq. (6) at time t
 
         skew = rotation(0.0).T @ (rotation(h) - rotation(-h)) / (2 * h)
         measured = np.array([skew[2, 1], skew[0, 2], skew[1, 0]])
@@ -414,9 +395,9 @@ def test_sec2_sec7_eq7_accessibility_rank_is_4_not_5():
 # 3. Path geometry, frame and projection
 # --------------------------------------------------------------------------------------
 
-_geometry_and_frame = _jit(jax.vmap(lambda path, u: (path.geometry(u), frenet.frame(path, u)), in_axes=(None, 0)))
-_arc_length_batch = _jit(jax.vmap(lambda path, u: path.arc_length(u), in_axes=(None, 0)))
-_point_batch = _jit(jax.vmap(lambda path, u: path.point(u), in_axes=(None, 0)))
+_geometry_and_frame = fast_jit(jax.vmap(lambda path, u: (path.geometry(u), frenet.frame(path, u)), in_axes=(None, 0)))
+_arc_length_batch = fast_jit(jax.vmap(lambda path, u: path.arc_length(u), in_axes=(None, 0)))
+_point_batch = fast_jit(jax.vmap(lambda path, u: path.point(u), in_axes=(None, 0)))
 
 
 def test_sec3_bezier_geometry_and_frenet_serret_match_finite_differences():
@@ -473,7 +454,7 @@ def test_sec3_helix_arc_and_line_geometry_closed_forms():
         np.testing.assert_array_equal(line[field], 0.0, err_msg=field)
 
 
-_project_batch = _jit(jax.vmap(lambda path, p: frenet.project(path, p), in_axes=(None, 0)))
+_project_batch = fast_jit(jax.vmap(lambda path, p: frenet.project(path, p), in_axes=(None, 0)))
 
 
 def test_sec3_projection_matches_brute_force_dense_sampling():
@@ -498,7 +479,7 @@ def test_sec3_projection_derivative_is_the_implicit_function_theorem():
     """Section 3: du*/dp (the custom_jvp) against finite differences of the projection."""
     path = _make("bezier")
     p = jnp.asarray(_states("bezier")[0, :3])
-    jac = np.asarray(_jit(jax.jacfwd(lambda path, p: frenet.project(path, p), argnums=1))(path, p))
+    jac = np.asarray(fast_jit(jax.jacfwd(lambda path, p: frenet.project(path, p), argnums=1))(path, p))
     eps = 1e-5
     us = np.asarray(_project_batch(path, jnp.concatenate([p + eps * jnp.eye(3), p - eps * jnp.eye(3)])))
     np.testing.assert_allclose(jac, (us[:3] - us[3:]) / (2 * eps), rtol=1e-7, atol=1e-12)
@@ -514,9 +495,9 @@ def test_sec3_path_frame_and_euler_angles_reconstruct_the_state(name):
         np.testing.assert_allclose(np.stack([t, n, b]) @ np.stack([t, n, b]).T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(np.cross(t, n), b, atol=1e-12)
         np.testing.assert_allclose(q[:3], center["point"][k] + center["dn"][k] * n + center["db"][k] * b, atol=1e-9)
-        relative = np.stack([t, n, b]) @ _rx(q[3]) @ _rz(q[4])
+        relative = np.stack([t, n, b]) @ rx(q[3]) @ rz(q[4])
         ph, ps, th = center["phi_e"][k], center["psi_e"][k], center["theta_e"][k]
-        np.testing.assert_allclose(relative, _rz(th) @ _ry(ps) @ _rx(ph), atol=1e-12)
+        np.testing.assert_allclose(relative, rz(th) @ ry(ps) @ rx(ph), atol=1e-12)
         e_frame = np.array([math.cos(th) * math.cos(ps), math.sin(th) * math.cos(ps), -math.sin(ps)])
         np.testing.assert_allclose(np.stack([t, n, b]) @ _heading(q[3], q[4]), e_frame, atol=1e-12)
     if name == "line":
@@ -689,7 +670,7 @@ def test_sec5_autodiff_lie_derivatives_agree_with_the_closed_form():
         return tuple(control.chained_form(path, q, u, kappa_hat=KAPPA_HAT, v=V, lie_derivatives=lie)
                      for lie in ("closed_form", "autodiff"))
 
-    closed, auto = _jit(jax.vmap(both))(states)
+    closed, auto = fast_jit(jax.vmap(both))(states)
     for field in ("a11", "a12"):
         np.testing.assert_allclose(getattr(auto, field), getattr(closed, field), rtol=1e-9, atol=1e-14)
 
@@ -726,7 +707,7 @@ def test_sec6_unsaturated_closed_loop_is_linear_in_s_solve_ivp():
     line = _make("line")
     ctrl = control.FLController(k1=K1, k2=K2, kappa_hat=KAPPA, saturation="none")
 
-    @_jit
+    @fast_jit
     def rhs(q):
         u = frenet.project(line, q[:3])
         cmd = control.fl_omega(line, q, u, ctrl, V)
@@ -758,7 +739,7 @@ def _commands(path, q, v):
     return {key: control.fl_omega(path, q, u, ctrl, v) for key, ctrl in variants.items()}
 
 
-_commands_batch = _jit(jax.vmap(_commands, in_axes=(None, 0, None)))
+_commands_batch = fast_jit(jax.vmap(_commands, in_axes=(None, 0, None)))
 
 
 def test_sec6_guard_saturation_drill_limit_damping_and_dead_zone():
@@ -848,7 +829,7 @@ def test_sec7_printed_eq15b_simplest_case():
     thetas = np.array([0.1, 0.3, 0.6])
     states = jnp.asarray([[40.0, 0.5, 0.0, 0.0, th] for th in thetas])  # 0.5 mm off the x axis, in the x-y plane
 
-    @_jit
+    @fast_jit
     def a12_and_fd(q):
         u = frenet.project(LINE_X, q[:3])
         a12 = control.chained_form(LINE_X, q, u, kappa_hat=0.0, v=1.0).a12
@@ -893,7 +874,7 @@ def _line_commands(states, **kwargs):
     def one(q):
         return control.fl_omega(LINE_X, q, frenet.project(LINE_X, q[:3]), ctrl, V)
 
-    return jax.tree.map(np.asarray, _jit(jax.vmap(one))(jnp.asarray(states)))
+    return jax.tree.map(np.asarray, fast_jit(jax.vmap(one))(jnp.asarray(states)))
 
 
 _SINGULAR_STATES = np.array([
@@ -952,7 +933,7 @@ def test_sec8_tube_and_start_checks():
     point = centre - 10.0 * toward_centre
     depths = np.array([1.0, 5.0, 9.0, 9.9995])
 
-    @_jit
+    @fast_jit
     def tube(p):
         q = jnp.concatenate([p, jnp.array([0.0, 0.5])])
         u = frenet.project(arc, p, jnp.asarray(5.0))
@@ -974,7 +955,7 @@ def test_sec7_sec8_straight_paths_need_no_small_curvature():
     """Sections 7 and 8: a Line has c = 0 exactly and a constant parallel-transport frame (+x: n = +y, b = +z)."""
     straight = paths.Bezier(control_points=[[0.0, 0.0, 0.0], [40.0, 0.0, 0.0], [90.0, 0.0, 0.0], [140.0, 0.0, 0.0]])
 
-    @_jit
+    @fast_jit
     def everything(q):
         return (frenet.frame(LINE_X, 30.0), LINE_X.geometry(30.0), frenet.path_errors(LINE_X, q),
                 straight.geometry(0.4))

@@ -24,6 +24,7 @@ import scipy.special
 from jax.test_util import check_grads
 
 from jneedle import frenet, model, paths
+from _reference import rx, ry, rz  # noqa: E402
 
 # --------------------------------------------------------------------------------------
 # Independent NumPy references
@@ -42,19 +43,6 @@ def _perp_unit(v, d):
     return w / np.linalg.norm(w)
 
 
-def _rx(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class RefLine:
@@ -623,8 +611,8 @@ def test_round_trip_position_and_orientation(name, rng):
         assert np.abs(p_back - q[:3]).max() <= 1e-9
         _record("round-trip position error (mm)", np.abs(p_back - q[:3]).max())
         np.testing.assert_allclose(math.hypot(err.dn, err.db), err.distance, atol=1e-12)
-        r_back = np.stack([t, n, b], axis=1) @ _rz(err.theta_e) @ _ry(err.psi_e) @ _rx(err.phi_e)
-        r_needle = _rx(q[3]) @ _rz(q[4])
+        r_back = np.stack([t, n, b], axis=1) @ rz(err.theta_e) @ ry(err.psi_e) @ rx(err.phi_e)
+        r_needle = rx(q[3]) @ rz(q[4])
         np.testing.assert_allclose(np.asarray(model.rotation_matrix(q[3], q[4])), r_needle, atol=1e-15)
         assert np.abs(r_back - r_needle).max() <= 1e-9
         _record("round-trip rotation error", np.abs(r_back - r_needle).max())
@@ -764,7 +752,7 @@ def test_line_frame_along_x_is_y_z():
     err = _errors(line, jnp.asarray([30.0, 2.0, -1.5, 0.3, 0.2]))
     np.testing.assert_allclose([err.u, err.dn, err.db], [30.0, 2.0, -1.5], atol=1e-12)
     # Along +x the path frame is the world frame: the errors are the Euler angles of R_N itself.
-    r = _rx(0.3) @ _rz(0.2)
+    r = rx(0.3) @ rz(0.2)
     np.testing.assert_allclose(err.theta_e, math.atan2(r[1, 0], r[0, 0]), atol=1e-14)
     np.testing.assert_allclose(err.psi_e, -math.asin(r[2, 0]), atol=1e-14)
     np.testing.assert_allclose(err.phi_e, math.atan2(r[2, 1], r[2, 2]), atol=1e-14)

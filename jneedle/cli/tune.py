@@ -20,7 +20,7 @@ per metric. Writes into --out: config.json, checkpoint.npz (every
 --checkpoint-every steps, atomically), result.json, tuned_scenario.json (the
 selected setup as a ready-to-run scenario file), paths.png and loss.png.
 
-Run: jneedle-tune [--scenario FILE.json|NAME] [--tune both] [--estimator mixed] [--steps 40] [--batch 8]
+Run: jneedle-tune [--scenario FILE.json|NAME] [--tune both] [--estimator pathwise] [--steps 40] [--batch 8]
      [--seed 0] [--x64] [--out DIR] [--resume]
 (installed by ``pip install .``), or ``python tuning/optimize_gains.py ...`` from a checkout: the same program.
 
@@ -100,7 +100,7 @@ def _range_text(low, high, low_allowed, unit) -> str:
 def parse_args(argv=None) -> argparse.Namespace:
     parser = _Parser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--scenario", metavar="FILE.json|NAME", default="two_obstacles",
-                        help="a scenario file (schema: README), a built-in scenario by name (two_obstacles, "
+                        help="a scenario file (schema: docs/scenario-files.md), a built-in scenario by name (two_obstacles, "
                              "straight_line, obstacle, helix), or planning-SEED (a generated planning problem)")
     parser.add_argument("--tune", choices=("gains", "path", "both"), default="both", help="what to tune")
     parser.add_argument("--init", choices=("path", "straight"), default=None,
