@@ -116,6 +116,7 @@ def test_bad_flags_give_one_line_and_exit_2(flags, expected, tmp_path, capsys):
     ("offset_std", -1.0, None),
     ("kappa_spread", 1.0, None),
 ])
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_bad_uncertainty_is_refused_before_compiling(field, value, allowed, tmp_path, capsys):
     scenario = _scenario_file(str(tmp_path), **{field: value})
     out = tmp_path / "out"
@@ -504,6 +505,7 @@ def test_a_full_disk_stops_with_one_line_and_the_last_checkpoint_intact(file, st
     assert _checkpoint_step(out) == steps_on_disk
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_folder_with_only_its_config_resumes_from_step_0(finished, tmp_path, capsys):
     scenario, out, reference = finished
     stuck = _copy(out, tmp_path, "stuck", files=["config.json"])  # SIGKILL during the first compile

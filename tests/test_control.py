@@ -211,6 +211,7 @@ def _print_worst():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("name", PATH_NAMES)
 def test_states_are_interior_closest_points(name):
     path, states, us, _, lib = _numbers(name)
@@ -407,6 +408,7 @@ _LINE_PAIRS = [("autodiff", "hard"), ("closed_form", "smooth")]
 _BEZIER_PAIRS = [("autodiff", "smooth"), ("closed_form", "hard")]
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("lie, saturation", _LINE_PAIRS)
 def test_guards_line(lie, saturation):
     grads, cmds = _guard_results("line", lie, saturation)
@@ -421,6 +423,7 @@ def test_guards_line(lie, saturation):
         np.testing.assert_array_equal(np.asarray(cmd.chained.tube), 1.0)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("lie, saturation", _BEZIER_PAIRS)
 def test_guards_bezier_curved_and_collinear(lie, saturation):
     grads, cmds = _guard_results("bezier", lie, saturation)
@@ -605,6 +608,7 @@ def test_chained_form_rejects_bad_input():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_jit_and_vmap_match_plain_calls(rng):
     path = _make("arc")
     states = jnp.asarray(_random_states(path, rng, 3))
@@ -646,6 +650,7 @@ def _both_modes(path, q):
     )
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_float32_smoke():
     f32 = jnp.float32
     path64 = _make("arc")
@@ -670,6 +675,7 @@ def test_float32_smoke():
             np.testing.assert_allclose(a, b, rtol=1e-3, err_msg=field)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("lie", ["autodiff", "closed_form"])
 def test_exactly_symmetric_planar_state_still_rotates(lie):
     """a11 = 0 exactly off the path while rotation acts (planar motion in the path's plane):

@@ -433,6 +433,7 @@ def test_sec3_bezier_geometry_and_frenet_serret_match_finite_differences():
     np.testing.assert_allclose(lengths, np.interp(us, np.linspace(0.0, 1.0, 200_001), cumulative), rtol=1e-8)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_sec3_helix_arc_and_line_geometry_closed_forms():
     """Section 3: helix c, tau = c cot(alpha), radius sin(alpha)^2 / c; arc c = 1/R, tau = 0; line all 0."""
     c, alpha = _HELIX_CURVATURE, _HELIX_ANGLE

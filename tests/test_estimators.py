@@ -67,6 +67,7 @@ def test_pathwise_is_the_exact_mean_gradient_and_its_variance_is_the_sample_vari
     np.testing.assert_allclose(float(info["variance"]), np.sum(np.var(scaled, axis=0, ddof=1)) / 16, rtol=1e-10)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_mixed_weights_by_inverse_variance_and_falls_back_when_the_surrogate_fails():
     samples = _samples(16)
     mixed = estimators.Mixed(estimators.ZerothOrder(num_pairs=32))
@@ -105,6 +106,7 @@ def test_estimator_names_and_bad_settings():
     assert estimators.Mixed().rollouts(8) == 8 + 2 * 8 * 8
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_single_sample_has_no_measured_variance_and_is_not_trusted():
     samples = _samples(1)
     _, info = estimators.Pathwise().estimate(_loss, None, _PARAMS, samples, jax.random.key(0), _SCALE)

@@ -419,6 +419,7 @@ def test_step_gradients_second_order_forward():
         check_grads(_jit_step_packed, (packed,), order=2, modes=("fwd",))
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_step_gradients_second_order_reverse():
     """Reverse-mode second derivatives at every point (the largest program of this file to compile)."""
     for point in _GRAD_POINTS:
@@ -471,6 +472,7 @@ def test_jit_matches_plain_call(rng):
     np.testing.assert_allclose(jitted, plain, rtol=1e-13, atol=1e-12)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_vmap_matches_loop(rng):
     batch, n, dt = 4, 400, 0.05
     q0s = np.column_stack([rng.uniform(-5, 5, (batch, 3)), rng.uniform(-3, 3, batch), rng.uniform(0, 0.5, batch)])
@@ -509,6 +511,7 @@ def _assert_f32_close(got, reference):
     np.testing.assert_allclose(got, np.asarray(reference), rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_float32_smoke(rng):
     q64 = np.array([1.0, -2.0, 0.5, 0.8, 0.3])
     q32 = jnp.asarray(q64, jnp.float32)

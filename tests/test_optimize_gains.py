@@ -30,6 +30,7 @@ def _run(*args):
     return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
     with open("examples/scenarios/obstacle.json") as handle:
         data = json.load(handle)
@@ -45,6 +46,7 @@ def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
     assert missing.returncode == 2 and "cannot read the scenario file" in missing.stderr
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_bad_flags_exit_2(tmp_path):
     for flags in (["--steps", "-1"], ["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"], ["--lr", "inf"],
                   ["--lr", "nan"], ["--clip", "inf"], ["--damping", "inf"], ["--sigma-path", "0"],
@@ -55,6 +57,7 @@ def test_bad_flags_exit_2(tmp_path):
         assert "error" in result.stderr
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypatch):
     out = tmp_path / "taken"
     out.mkdir()
@@ -135,6 +138,7 @@ def test_tuning_killed_with_sigkill_resumes_to_the_same_result(reference_run, tm
     assert not [name for name in os.listdir(out) if name.endswith(".tmp")]
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_resume_refuses_another_configuration(reference_run, tmp_path, capsys):
     import shutil
 

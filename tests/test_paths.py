@@ -84,6 +84,7 @@ def test_helix_curvature_torsion_equal_construction(curvature, torsion):
     np.testing.assert_allclose(helix.point(0.0), [2.0, 1.0, -1.0], atol=1e-14)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_helix_from_axis_matches_paper_scenario_geometry():
     alpha, c = 0.1, 1 / 600
     helix = paths.Helix.from_axis(start=[0.0, 0.0, 0.0], axis=[1.0, 0.0, 0.0], side=[0.0, 1.0, 0.0],
@@ -202,6 +203,7 @@ def test_collinear_bezier_has_zero_curvature_and_finite_everything():
     assert np.all(np.isfinite(grad.control_points))
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_paths_are_differentiable_in_their_leaves():
     from jax.test_util import check_grads
 
@@ -226,6 +228,7 @@ def test_paths_are_differentiable_in_their_leaves():
     check_grads(jax.jit(bezier_length), (jnp.asarray(QUINTIC),), order=1, modes=("fwd", "rev"))
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_jit_and_vmap_match_plain_call():
     arcs = paths.Arc(start=jnp.zeros((4, 3)), tangent=jnp.tile(jnp.array([1.0, 0, 0]), (4, 1)),
                      bend=jnp.tile(jnp.array([0.0, 1, 0]), (4, 1)), radius=jnp.array([50.0, 100, 130, 600]),
@@ -241,6 +244,7 @@ def test_jit_and_vmap_match_plain_call():
     assert out.shape == (4, 3)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_float32_smoke():
     for path, u in [
         (paths.Line(np.zeros(3, np.float32), np.array([1, 0, 0], np.float32), np.float32(140)), np.float32(3)),
@@ -287,6 +291,7 @@ def test_bad_input_raises_clear_error(make, message):
     lambda: paths.Bezier([[0.0, 0, 0], [15.0, 5.0, 0], [40.0, 9.0, 3.0], [60.0, 6.0, 5.0], [80.0, 0.0, 2.0]]),
     lambda: paths.Bezier([[0.0, 0, 0], [1.0, 2.0, 3.0]]),  # degree 1: second and third derivatives 0
 ])
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_closed_form_derivatives_match_nested_autodiff(make):
     """Line, Arc, Helix and Bezier override `derivatives` with closed forms; the base class's nested jvp is the
     reference (for a Bezier, that of its de Casteljau point)."""

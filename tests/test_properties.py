@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jneedle
-from jneedle import control, frenet, model, paths
+from jneedle import control, model, paths
 
 NUM_STEPS = 150  # 1.5 mm of insertion
 KAPPA = 0.002
@@ -104,6 +104,7 @@ _final_distance_grad = jax.jit(jax.grad(_final_distance, argnums=(0, 1, 3)))
 
 
 # Lines are covered by the finite-difference gradient tests (test_tuning.py, test_simulate.py).
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("kind", ["arc", "helix", "bezier"])
 @settings(max_examples=4, deadline=None)
 @given(data=st.data())
@@ -149,6 +150,7 @@ def _chained_and_grads(path, q, u, controller):
 _chained_and_grads_jit = jax.jit(_chained_and_grads)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("kind", ["line", "bezier_collinear", "arc"])
 @settings(max_examples=10, deadline=None)
 @given(data=st.data())
@@ -177,6 +179,7 @@ def test_singular_states_stay_finite(kind, data):
     assert abs(float(command.omega)) <= 10.0
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_member_does_not_depend_on_the_rest_of_its_batch():
     """Same numbers whatever its position and companions; alone, the same to round-off (see README)."""
     scenario = jneedle.scenarios.helix()

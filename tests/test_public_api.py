@@ -28,6 +28,7 @@ def test_an_unknown_attribute_is_still_an_attribute_error():
         jneedle.no_such_thing  # noqa: B018
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_loaded_scenario_file_runs_and_samples():
     setup = jneedle.load_scenario("examples/scenarios/line_sphere.json")
     trajectory = setup.run(num_steps=50)
@@ -37,6 +38,7 @@ def test_a_loaded_scenario_file_runs_and_samples():
     assert batch.state.shape == (3, 51, 5)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_scenario_run_batches_over_kappa_alone():
     scenario = scenarios.tuning_scenarios()["two_obstacles"]
     kappas = scenario.kappa * jnp.array([0.9, 1.0, 1.1])
@@ -46,6 +48,7 @@ def test_scenario_run_batches_over_kappa_alone():
     np.testing.assert_allclose(batch.state[2], single.state, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_scenario_run_takes_overrides_of_its_own_settings():
     scenario = scenarios.tuning_scenarios()["two_obstacles"]
     trajectory = scenario.run(num_steps=30, save_every=10)

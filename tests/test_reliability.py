@@ -201,6 +201,7 @@ def test_7_non_integer_counts_are_refused(count):
 # ----------------------------------------------------------------------------- 9. memory bounded by the saved rows
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_9_memory_does_not_grow_with_num_steps_when_rows_are_not_saved():
     arguments = (LINE, Q0, CONTROLLER, 0.002, 1.0, 0.01, jnp.inf, 0.05, None)
 
@@ -216,6 +217,7 @@ def test_9_memory_does_not_grow_with_num_steps_when_rows_are_not_saved():
     assert huge == small and small < 1e6
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_9_saved_rows_equal_the_full_run_with_noise():
     # (without noise: tests/test_simulate.py) the noise is the only scanned input, chunked with the rows
     noise = 0.01 * jax.random.normal(jax.random.key(0), (STEPS + 1, 3))
@@ -240,6 +242,7 @@ def test_11_a_tip_that_turns_back_stops_with_its_own_status():
     assert np.all(trajectory.state[last:, 4] == trajectory.state[last, 4])
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_11_a_true_tip_outside_the_tube_stops_even_when_the_image_is_on_the_path():
     # An arc of radius 20 mm bending toward +y from the origin; its tube is
     # B = 1 - d.K > 0.001. The needle starts 0.5 mm before the arc's start and

@@ -105,6 +105,7 @@ def test_uncertainty_is_centred_on_the_scenarios_plant_not_the_controllers_belie
     assert tuning.kappa_range(scenario, uncertainty) == pytest.approx((0.0018, 0.0022))
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_straight_planning_start_leaves_along_the_heading_and_ends_at_the_target():
     problem = planning.planning_problem(3)
     bezier = tuning.straight_bezier(problem.scenario.q0, problem.scenario.target, degree=5)
@@ -120,6 +121,7 @@ def test_straight_planning_start_leaves_along_the_heading_and_ends_at_the_target
         np.testing.assert_allclose(np.linalg.norm(np.cross(offset, segment)), 0.0, atol=1e-9)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("seed", range(8))
 def test_planning_problems_are_hard_for_the_straight_start_and_have_a_feasible_detour(seed):
     problem = planning.planning_problem(seed)

@@ -296,6 +296,7 @@ def _stack(trajectories):
     return jax.tree.map(lambda *xs: np.stack(xs), *trajectories)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_vmap_of_simulate_equals_the_loop(single_runs):
     arc, q0, kappa, k1, k2 = _batch_inputs()
     batched = jax.vmap(lambda q, kap, a, b: simulate(arc, q, _controller(k1=a, k2=b), kappa=kap, num_steps=N_SHORT))(
@@ -332,6 +333,7 @@ def test_jit_of_simulate_with_a_closed_over_controller(single_runs):
     _assert_trajectories_close(_np(jax.tree.map(lambda x: x[1], batched)), single_runs[1])
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_simulate_batch_equals_the_loop(single_runs):
     """simulate_batch with batched q0, kappa and gains equals the loop; a member alone or among copies is the same."""
     arc, q0, kappa, k1, k2 = _batch_inputs()
@@ -351,6 +353,7 @@ def test_simulate_batch_equals_the_loop(single_runs):
 # ----------------------------------------------------------------------------- 6. compilation
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_new_numeric_values_do_not_recompile():
     cache_size = simulate_module._rollout_jit._cache_size
     q0 = jnp.array([0.0, 0.3, 0.4, 0.0, 0.05])
@@ -374,6 +377,7 @@ def test_new_numeric_values_do_not_recompile():
     assert cache_size() == before + 1
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_simulate_batch_does_not_retrace_on_new_values(monkeypatch):
     """simulate_batch's docstring promise: new values (or the same ones) do not re-trace or recompile.
 
@@ -482,6 +486,7 @@ def test_nonfinite_member_of_a_vmapped_batch(single_runs):
 # ----------------------------------------------------------------------------- 8. metrics
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_depth_parameter_on_an_arc():
     arc = _obstacle_arc()
     radius, angle = 130.0, math.asin(70.0 / 130.0)
@@ -559,6 +564,7 @@ def test_clearance_and_target_error(offset_runs, stopped_run):
                                np.linalg.norm(trajectory.state[-1, :3] - target), rtol=1e-14)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_tracking_metrics_collects_the_parts(offset_runs):
     path, _, trajectory = offset_runs["arc130"]
     sphere = Sphere(center=jnp.array([70.0, 0.0, 0.0]), radius=5.0)
@@ -605,6 +611,7 @@ def test_obstacle_scenario_geometry():
     np.testing.assert_allclose(sc.target, [140.0, 0.0, 0.0])
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_helix_scenario_geometry():
     sc = scenarios.helix()
     path = sc.path
@@ -768,6 +775,7 @@ def _gradient_setup(lie_derivatives):
     return loss, jnp.array([25.0, 10.0, 300.0])
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_lie_derivatives_agree_for_a_tip_in_the_normal_plane_of_the_path_start():
     """Autodiff and closed-form a11, a12 agree when the closest point is the path start itself.
 
@@ -854,6 +862,7 @@ def test_truncated_gradient_is_the_gradient_of_the_last_window():
         final(gains, q0, 10, q0[4], -1)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_save_every_keeps_the_same_states_at_the_saved_steps():
     line = _x_line()
     q0 = jnp.array([0.0, 0.4, -0.3, 0.2, 0.05])
@@ -872,6 +881,7 @@ def test_save_every_keeps_the_same_states_at_the_saved_steps():
         simulate(line, q0, controller, kappa=KAPPA, num_steps=5, save_every=0)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_chunked_batch_equals_the_vmapped_one():
     line = _x_line()
     q0 = jnp.tile(jnp.array([0.0, 0.4, -0.3, 0.2, 0.05]), (7, 1)).at[:, 1].add(jnp.linspace(0, 0.2, 7))
@@ -927,6 +937,7 @@ def test_simulate_validation(overrides, field):
     assert field in str(info.value)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_position_noise_is_what_the_controller_sees(rng):
     noise = 0.01 * rng.standard_normal((11, 3))
     trajectory = _np(_call(position_noise=jnp.asarray(noise)))

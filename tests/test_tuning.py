@@ -114,6 +114,7 @@ def test_reach_penalty_is_zero_when_reachable_and_matches_the_exact_check():
         assert (value == 0.0) == reachable, (bend, value)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_reach_penalty_gradient_matches_finite_differences():
     start = jnp.array([0.0, 0, 0, 0, 0.3])
     points = _reaching_bezier(8.0).control_points
@@ -239,6 +240,7 @@ def test_optimizer_rejects_unknown_choice():
     assert isinstance(tuning.make_optimizer("both"), optax.GradientTransformation)
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_curvature_penalty_is_a_hinge_at_the_limit():
     arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=100.0, length=50.0)  # c = 0.01
     assert float(objectives.curvature_penalty(arc, 0.02)) < 1e-5

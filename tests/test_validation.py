@@ -167,6 +167,7 @@ def test_turning_beyond_the_needle_is_reported_where_and_why():
         scenario.check()
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 @pytest.mark.parametrize("state_dtype", [jnp.float32, jnp.float64])
 def test_the_state_sets_the_precision(state_dtype):
     """One rule: float leaves of paths, controllers and scalars follow the state's (or point's) dtype."""
