@@ -867,9 +867,21 @@ def plot_loss_history(history: Sequence[Mapping[str, float]], terms: Sequence[st
             where = "untuned" if records[best]["step"] < 0 else f"step {records[best]['step']}"
             ax.plot(x[best], y[best], "*", color="gold", mec="k", ms=13, zorder=6, label=f"selected ({where})")
     ax.set_yscale("log")
+    # A term that collapses (a clearance penalty at 1e-36 once the margin is met) would stretch the
+    # axis over tens of decades and flatten everything that matters: show 8 decades below the
+    # largest value; lower values sit at the bottom edge, clipped.
+    finite = [np.asarray(line.get_ydata(), float) for line in ax.get_lines()]
+    finite = [values[np.isfinite(values)] for values in finite]
+    top = max((float(values.max()) for values in finite if values.size), default=np.nan)
+    if np.isfinite(top) and top > 0:
+        bottom = max(ax.get_ylim()[0], top * 1e-8)
+        ax.set_ylim(bottom, ax.get_ylim()[1])
+        for line in ax.get_lines():
+            if line.get_transform() is ax.transData:
+                line.set_ydata(np.clip(np.asarray(line.get_ydata(), float), bottom, None))
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("optimizer step")
-    ax.set_ylabel("weighted term, training batch mean\n(log scale)")
+    ax.set_ylabel("weighted term, training batch mean\n(log scale, 8 decades; lower values at the bottom edge)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     if title:

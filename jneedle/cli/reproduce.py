@@ -50,9 +50,12 @@ def main(argv=None) -> int:
           flush=True)
 
     rows, table = [], {}
-    for index, name in enumerate(names):
+    for name in names:
         scenario = all_scenarios[name]
-        q0 = scenarios.perturbed_starts(scenario, jax.random.key(index), args.ensemble)
+        # Each scenario's starts come from its own key (its place among the paper's three), so a
+        # scenario's figures do not depend on which others run or in what order.
+        seed = list(all_scenarios).index(name)
+        q0 = scenarios.perturbed_starts(scenario, jax.random.key(seed), args.ensemble)
         start = time.perf_counter()
         trajectories = scenario.run(q0=q0)
         jax.block_until_ready(trajectories)

@@ -372,7 +372,7 @@ def progress_line(state, metrics, steps, elapsed, per_step, after_training=0.0) 
     alpha = f" alpha {metrics['alpha']:.2f}" if "alpha" in metrics else ""
     return (f"step {state.step:4d}/{steps} loss {metrics['loss']:.4g} = {terms} | |grad| {metrics['grad_norm']:.2e}"
             f"{alpha} | clearance {metrics['clearance']:.2f} mm rmse {metrics['rmse']:.4f} mm "
-            f"target err {metrics['target_error']:.4f} mm | k1 {metrics['k1']:.4g} k2 {metrics['k2']:.4g} | "
+            f"target err {metrics['target_error']:.4f} mm | at k1 {metrics['k1']:.4g} k2 {metrics['k2']:.4g} | "
             f"{elapsed:.0f} s, ETA {eta}")
 
 
@@ -623,12 +623,13 @@ def _run(args, interrupts: Interrupts) -> int:
         _plots(out, scenario, untuned, selected, state, test["trajectories"]["untuned"],
                test["trajectories"]["tuned"], test["summary"], float(weights.margin))
     print(f"\nheld-out test batch of {args.test_batch} needles (mm), exact law:")
-    print(f"{'':9s} {'objective':>10s} {'target':>8s} {'RMSE':>8s} {'min clear':>9s} {'reached':>8s} "
-          f"{'collided':>8s} {'margin!':>8s} {'success':>8s}")
+    print(f"{'':9s} {'objective':>10s} {'worst clear':>11s} {'margin violated':>15s} {'mean target':>11s} "
+          f"{'worst target':>12s} {'mean RMSE':>9s} {'reached':>8s} {'collided':>8s} {'success':>8s}")
     for label, summary in (("untuned", result["test"]["untuned"]), ("tuned", result["test"]["tuned"])):
-        print(f"{label:9s} {summary['objective_mean']:10.4g} {summary['target_error_mean']:8.4f} "
-              f"{summary['rmse_mean']:8.4f} {summary['clearance_min']:9.3f} {summary['reached_rate']:8.1%} "
-              f"{summary['collided_rate']:8.1%} {summary['margin_violated_rate']:8.1%} {summary['success_rate']:8.1%}")
+        print(f"{label:9s} {summary['objective_mean']:10.4g} {summary['clearance_min']:11.3f} "
+              f"{summary['margin_violated_rate']:15.1%} {summary['target_error_mean']:11.4f} "
+              f"{summary['target_error_worst']:12.4f} {summary['rmse_mean']:9.4f} {summary['reached_rate']:8.1%} "
+              f"{summary['collided_rate']:8.1%} {summary['success_rate']:8.1%}")
     print("tuned - untuned, paired 95 % bootstrap interval:")
     for name, entry in comparison.items():
         print(f"  {name:16s} {entry['difference']:+.4g} [{entry['low']:+.4g}, {entry['high']:+.4g}] "
