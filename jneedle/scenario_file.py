@@ -92,6 +92,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jneedle.io import plain as _plain  # float32 values as their shortest decimals
+
 __all__ = ["ScenarioFileError", "TuningSetup", "load_scenario", "parse_scenario", "path_to_dict", "scenario_to_dict"]
 
 #: The largest scenario file read (bytes).
@@ -665,12 +667,6 @@ def load_scenario(filename: str | os.PathLike) -> TuningSetup:
     except RecursionError:
         fail("the file is nested too deeply to read (the schema needs 4 levels)")
     return parse_scenario(data, source)
-
-
-def _plain(value: Any) -> Any:
-    from jneedle.io import plain
-
-    return plain(value)
 
 
 def path_to_dict(path: Any) -> dict:
