@@ -1,9 +1,12 @@
-r"""Tuning of the FL gains and the planned path, robust over uncertain tissue, that can be trusted.
+r"""Tuning of a controller's parameters and the planned path, robust over uncertain tissue, that can be trusted.
 
 What is tuned (a dict pytree, the optimizer's leaves):
 
-* ``gains``: ``log_k1``, ``log_k2``: positive gains by reparametrization
-  (``k = exp(log_k)``), never by clipping;
+* ``gains``: the controller's parameters, unconstrained by reparametrization,
+  never by clipping (:mod:`jneedle.tunable`): for the paper's FL law
+  (``controller="fl"``, the default) ``log_k1``, ``log_k2`` (``k = exp(log_k)``);
+  for sliding mode (``"smc"``) ``log_lookahead``, ``log_tolerance``; for duty
+  cycling (``"duty"``) ``log_gain``, ``log_lookahead``, ``logit_heading_gain``;
 * ``path``: the free control points of a :class:`~jneedle.paths.Bezier`
   whose first two control points (entry point and entry tangent) and, by
   option, the last (the target) are fixed.
@@ -12,13 +15,15 @@ Two objectives of the same terms (:mod:`jneedle.objectives`), each a mean over
 needles drawn from :class:`Uncertainty` (plant curvature around the
 scenario's ``kappa``, entry offset and heading, imaging noise):
 
-* the **objective** (:func:`needle_objective`): the deployed loop, the paper's
-  exact law with hard saturation, no damping, every needle's target error
-  counted (a needle that failed stopped short of the target);
-* the differentiable **surrogate** (:func:`surrogate_loss`): smooth
-  saturation ``omega_max tanh(omega / omega_max)``, the damped inversion
-  (``TuningProblem.damping``; the exact law jumps across ``a11 = 0``, which
-  makes the loop chaotic and its gradients explode) and truncated
+* the **objective** (:func:`needle_objective`): the deployed loop (for FL the
+  paper's exact law with hard saturation, no damping; the other laws with
+  hard switching), every needle's target error counted (a needle that failed
+  stopped short of the target);
+* the differentiable **surrogate** (:func:`surrogate_loss`): the smooth
+  version of the same law (FL: smooth saturation ``omega_max tanh(omega /
+  omega_max)`` and the damped inversion, ``TuningProblem.damping``: the exact
+  law jumps across ``a11 = 0``, which makes the loop chaotic and its gradients
+  explode; sliding mode and duty cycling: their smooth switches) and truncated
   backpropagation. Only the pathwise estimator uses it.
 
 An estimator of :mod:`jneedle.estimators` turns them into a gradient; the
@@ -30,8 +35,9 @@ gains, adam for path))``. :func:`make_update` returns the jitted pure
 parameters are scored by the objective on a fixed validation batch (the same
 needles for every candidate: common random numbers) and checked for
 feasibility (:func:`infeasibility`: the path within reach of the stiffest
-plant, :meth:`~jneedle.scenarios.Scenario.check`). The untuned scenario (its own
-path and gains) is the first candidate (``best_step = -1``). The run returns the best feasible candidate, so
+plant, :meth:`~jneedle.scenarios.Scenario.check`, the deployed controller's own
+check). The untuned scenario (its own path and the controller's untuned
+parameters) is the first candidate (``best_step = -1``). The run returns the best feasible candidate, so
 it never ends worse than its start on its own validation objective; before
 and after are then measured on a separate test batch
 (:mod:`jneedle.evaluation`). A step whose loss, metrics or parameters are not
@@ -65,11 +71,12 @@ from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.checkpoints import TuningState
 from jneedle.closed_loop import Trajectory, _check_start, simulate, simulate_batch
-from jneedle.control import FLController
 from jneedle.estimators import Pathwise
 from jneedle.objectives import LossWeights, loss_terms, weighted_terms
 from jneedle.paths import Bezier, Path
-from jneedle.scenarios import Scenario, ScenarioError, turning_limit
+from jneedle.plants import ReducedBicycle
+from jneedle.scenarios import Scenario, ScenarioError, curvature_limit, turning_limit
+from jneedle.tunable import Tunable, get_tunable, physical_values
 
 __all__ = [
     "EXTREME_SIGMAS",
@@ -368,6 +375,12 @@ class TuningProblem:
             steps, 0 for exact gradients (static); see :func:`~jneedle.closed_loop.simulate`.
         fixed_path: if not None, the path used whatever ``params["path"]``
             holds (gains-only tuning on the scenario's own path, not a Bezier fit).
+        plant: the loop's plant part (:mod:`jneedle.plants`), None: the paper's
+            reduced model. A plant without the reduced model's turning (the
+            6-DOF :class:`~jneedle.plants.Unicycle`) makes feasibility the
+            path's curvature (:func:`~jneedle.scenarios.curvature_limit`).
+        controller: the :data:`~jneedle.tunable.TUNABLES` name of the tuned
+            controller family, ``"fl"``, ``"smc"`` or ``"duty"`` (static).
         devices: a tuple of devices to shard the batched calls over (static: the
             validation and test batches and :func:`loss_and_metrics`; the
             estimators vmap :func:`~jneedle.closed_loop.simulate` on one
@@ -389,20 +402,28 @@ class TuningProblem:
     truncate_gradient: int = static_field(default=0)
     fixed_path: Any = None
     devices: tuple | None = static_field(default=None)
+    plant: Any = None
+    controller: str = static_field(default="fl")
+
+    @property
+    def tunable(self) -> Tunable:
+        """The :class:`~jneedle.tunable.Tunable` of ``controller``."""
+        return get_tunable(self.controller)
 
 
 def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None = None,
                           weights: LossWeights | None = None, tune: str = "both", batch: int = 8,
                           degree: int = 5, fix_end: bool = True, damping: float = 0.01,
                           truncate_gradient: int = 200, checkpoint: bool = True, init: str = "path",
-                          sigma_gains: float = 0.05, sigma_path: float = 0.5, target_radius: float = 0.5
-                          ) -> tuple[TuningProblem, dict[str, Any]]:
+                          sigma_gains: float = 0.05, sigma_path: float = 0.5, target_radius: float = 0.5,
+                          controller: str = "fl", plant: Any = None) -> tuple[TuningProblem, dict[str, Any]]:
     """A :class:`TuningProblem` and its starting parameters for a scenario.
 
     The starting Bezier is the scenario's path (itself if it is one, else
     :func:`bezier_from_path` of ``degree``), or with ``init="straight"`` the
-    planning start :func:`straight_bezier`; the starting gains are the
-    scenario's ``k1``, ``k2``. With ``tune="gains"`` the scenario's own path
+    planning start :func:`straight_bezier`; the starting parameters are the
+    controller's untuned ones (:meth:`~jneedle.tunable.Tunable.initial`: FL the
+    scenario's ``k1``, ``k2``). With ``tune="gains"`` the scenario's own path
     is used as it is (``TuningProblem.fixed_path``).
 
     Args:
@@ -421,14 +442,23 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
         checkpoint: ``jax.checkpoint`` the scan body.
         init: ``"path"`` (the scenario's path) or ``"straight"`` (:func:`straight_bezier`).
         sigma_gains, sigma_path, target_radius: see :class:`TuningProblem`.
+        controller: ``"fl"``, ``"smc"`` or ``"duty"`` (:data:`~jneedle.tunable.TUNABLES`).
+        plant: the loop's plant part, None: the reduced model (see :class:`TuningProblem`).
 
     Raises:
         ValueError: an invalid choice, or an uncertainty that :meth:`Uncertainty.check`
             refuses, before anything is traced.
     """
     scenario.check()
+    tunable = get_tunable(controller)
+    if plant is not None:
+        plant.check()
     if tune not in TUNE_CHOICES:
         raise ValueError(f"problem_from_scenario: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
+    if not _follows_reduced_model(plant) and tune != "gains":
+        # The reach term of the loss (objectives.reach_penalty) is the reduced model's invariant.
+        raise ValueError(f"problem_from_scenario: a {type(plant).__name__} plant tunes the controller only "
+                         f"(`tune='gains'`): the loss's reach term is the reduced model's, got `tune={tune!r}`.")
     if init not in ("path", "straight"):
         raise ValueError(f"problem_from_scenario: `init` must be 'path' or 'straight', got {init!r}.")
     if init == "straight" and tune == "gains":
@@ -460,17 +490,21 @@ def problem_from_scenario(scenario: Scenario, *, uncertainty: Uncertainty | None
                             weights=LossWeights() if weights is None else weights, damping=damping,
                             sigma_gains=sigma_gains, sigma_path=sigma_path, target_radius=target_radius, tune=tune,
                             batch=batch, checkpoint=checkpoint, truncate_gradient=truncate_gradient,
-                            fixed_path=scenario.path if tune == "gains" else None)
-    return problem, initial_params(Bezier(points), scenario.k1, scenario.k2, fix_end)
+                            fixed_path=scenario.path if tune == "gains" else None, plant=plant,
+                            controller=controller)
+    return problem, initial_params(Bezier(points), tunable.initial(scenario), fix_end, controller)
 
 
-def initial_params(problem_path: Bezier, k1: float, k2: float, fix_end: bool = True) -> dict[str, Any]:
-    """The parameter pytree for a starting Bezier and gains."""
+def initial_params(problem_path: Bezier, values: dict[str, float], fix_end: bool = True,
+                   controller: str = "fl") -> dict[str, Any]:
+    """The parameter pytree for a starting Bezier and the controller's physical parameter ``values``.
+
+    Example: ``initial_params(bezier, {"k1": 100.0, "k2": 20.0})`` gives
+    ``{"gains": {"log_k1": log 100, "log_k2": log 20}, "path": free control points}``.
+    """
     points = jnp.asarray(problem_path.control_points)
     free = points[2:-1] if fix_end else points[2:]
-    dtype = points.dtype
-    return {"gains": {"log_k1": jnp.log(jnp.asarray(k1, dtype)), "log_k2": jnp.log(jnp.asarray(k2, dtype))},
-            "path": free}
+    return {"gains": get_tunable(controller).leaves(values, points.dtype), "path": free}
 
 
 def smoothing_scale(problem: TuningProblem, params: dict[str, Any]) -> dict[str, Any]:
@@ -496,27 +530,28 @@ def path_from_params(problem: TuningProblem, params: dict[str, Any]) -> Path:
 
 
 def _gains(params: dict[str, Any]) -> dict[str, jax.Array]:
-    """``k1`` (1/mm^2) and ``k2`` (1/mm) of a parameter pytree."""
-    return {"k1": jnp.exp(params["gains"]["log_k1"]), "k2": jnp.exp(params["gains"]["log_k2"])}
+    """The physical controller parameters of a parameter pytree (FL: ``k1`` (1/mm^2), ``k2`` (1/mm))."""
+    return physical_values(params["gains"])
 
 
-def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, saturation: str = "smooth",
-                           lie_derivatives: str = "closed_form", damping: Any = None) -> FLController:
-    """The :class:`~jneedle.control.FLController` of the current gains (default: the surrogate's)."""
+def controller_from_params(problem: TuningProblem, params: dict[str, Any], *, surrogate: bool = True) -> Any:
+    """The controller of the current parameters: the surrogate's (default) or the deployed one.
+
+    FL's surrogate has smooth saturation and ``problem.damping``; the other laws their smooth switches.
+    """
+    return problem.tunable.build(problem.scenario, problem.tunable.values(params["gains"]), surrogate=surrogate,
+                                 damping=problem.damping)
+
+
+def deployed_controller(problem: TuningProblem, params: dict[str, Any]) -> Any:
+    """The controller the objective measures: FL's exact law with hard saturation and no damping; hard switching."""
+    return controller_from_params(problem, params, surrogate=False)
+
+
+def _run_kwargs(problem: TuningProblem) -> dict[str, Any]:
     scenario = problem.scenario
-    return FLController(**_gains(params), kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max,
-                        damping=problem.damping if damping is None else damping,
-                        saturation=saturation, lie_derivatives=lie_derivatives)
-
-
-def deployed_controller(problem: TuningProblem, params: dict[str, Any]) -> FLController:
-    """The controller the objective measures: the exact law, hard saturation, no damping."""
-    return controller_from_params(problem, params, saturation="hard", damping=0.0)
-
-
-def _run_kwargs(scenario: Scenario) -> dict[str, Any]:
     return dict(num_steps=scenario.num_steps, v=scenario.v, dt=scenario.dt, target_depth=scenario.target_depth,
-                theta0_hat=scenario.q0[4])
+                theta0_hat=scenario.q0[4], plant=problem.plant)
 
 
 def _needle_value(problem: TuningProblem, path: Path, trajectory: Trajectory, surrogate: bool):
@@ -549,7 +584,7 @@ def surrogate_loss(params: dict[str, Any], condition: dict[str, Any], problem: T
     path = path_from_params(problem, params)
     trajectory = simulate(path, condition["q0"], controller_from_params(problem, params), kappa=condition["kappa"],
                           position_noise=condition["noise"], checkpoint=problem.checkpoint,
-                          truncate_gradient=problem.truncate_gradient, **_run_kwargs(problem.scenario))
+                          truncate_gradient=problem.truncate_gradient, **_run_kwargs(problem))
     return _needle_value(problem, path, trajectory, surrogate=True)
 
 
@@ -557,7 +592,7 @@ def needle_objective(params: dict[str, Any], condition: dict[str, Any], problem:
     """``(objective, aux)`` of one needle for the deployed loop (:func:`deployed_controller`)."""
     path = path_from_params(problem, params)
     trajectory = simulate(path, condition["q0"], deployed_controller(problem, params), kappa=condition["kappa"],
-                          position_noise=condition["noise"], **_run_kwargs(problem.scenario))
+                          position_noise=condition["noise"], **_run_kwargs(problem))
     return _needle_value(problem, path, trajectory, surrogate=False)
 
 
@@ -573,7 +608,7 @@ def loss_and_metrics(params: dict[str, Any], key: jax.Array, problem: TuningProb
     trajectories = simulate_batch(path, conditions["q0"], controller_from_params(problem, params),
                                   kappa=conditions["kappa"], position_noise=conditions["noise"],
                                   checkpoint=problem.checkpoint, truncate_gradient=problem.truncate_gradient,
-                                  devices=problem.devices, **_run_kwargs(problem.scenario))
+                                  devices=problem.devices, **_run_kwargs(problem))
     values, aux = jax.vmap(lambda t: _needle_value(problem, path, t, surrogate=True))(trajectories)
     aux = {name: jnp.mean(value) for name, value in aux.items()}
     return jnp.mean(values), aux
@@ -591,7 +626,9 @@ def make_optimizer(tune: str, lr_gains: float = 0.05, lr_path: float = 0.5, clip
         raise ValueError(f"make_optimizer: `tune` must be one of {TUNE_CHOICES}, got {tune!r}.")
     gains = optax.adam(lr_gains) if tune in ("gains", "both") else optax.set_to_zero()
     path = optax.adam(lr_path) if tune in ("path", "both") else optax.set_to_zero()
-    labels = {"gains": {"log_k1": "gains", "log_k2": "gains"}, "path": "path"}
+    def labels(params):  # any controller's gains dict
+        return {"gains": jax.tree.map(lambda _: "gains", params["gains"]), "path": "path"}
+
     chain = optax.chain(optax.clip_by_global_norm(clip), optax.partition({"gains": gains, "path": path}, labels))
     # A non-finite gradient (a chaotic surrogate, a NaN needle) skips its step
     # instead of turning Adam's moments NaN for the rest of the run; the
@@ -670,7 +707,7 @@ def make_random_search_update(problem: TuningProblem, population: int = 8) -> Ca
 
 
 @functools.partial(jax.jit, static_argnames=("with_metrics", "keep_every"))
-def _objective_batch(problem: TuningProblem, path: Path, controller: FLController, conditions: dict,
+def _objective_batch(problem: TuningProblem, path: Path, controller: Any, conditions: dict,
                      with_metrics: bool = False, keep_every: int = 0):
     """Per-needle objective values and aux of the deployed loop; optionally Table I metrics and thinned rows.
 
@@ -681,7 +718,7 @@ def _objective_batch(problem: TuningProblem, path: Path, controller: FLControlle
     scenario = problem.scenario
     trajectories = simulate_batch(path, conditions["q0"], controller, kappa=conditions["kappa"],
                                   position_noise=conditions["noise"], devices=problem.devices,
-                                  **_run_kwargs(scenario))
+                                  **_run_kwargs(problem))
     values, aux = jax.vmap(lambda t: _needle_value(problem, path, t, surrogate=False))(trajectories)
     result = {"values": values, "aux": aux}
     if with_metrics:
@@ -694,52 +731,72 @@ def _objective_batch(problem: TuningProblem, path: Path, controller: FLControlle
 
 @dataclasses.dataclass(frozen=True)
 class Setup:
-    """A concrete candidate: a path and the deployed controller's gains.
+    """A concrete candidate: a path and the deployed controller's physical parameters.
 
     Attributes:
         path: the planned path.
-        k1: gain (1/mm^2).
-        k2: gain (1/mm).
+        gains: ``{name: value}`` of the tuned family's parameters (FL: ``k1``
+            (1/mm^2), ``k2`` (1/mm)), plain floats.
         label: where it came from (``"untuned"``, ``"step 12"``).
     """
 
     path: Path
-    k1: float
-    k2: float
+    gains: dict[str, float]
     label: str = ""
 
-    def controller(self, problem: TuningProblem) -> FLController:
-        """The deployed controller with these gains: the scenario's, exact law and hard saturation."""
-        return problem.scenario.controller(k1=self.k1, k2=self.k2)
+    def controller(self, problem: TuningProblem) -> Any:
+        """The deployed controller with these parameters (FL: exact law, hard saturation; hard switching)."""
+        return problem.tunable.build(problem.scenario, self.gains, surrogate=False)
+
+    def describe(self, problem: TuningProblem) -> str:
+        """``"k1 = 100 /mm^2, k2 = 20 /mm"``: the parameters with their units."""
+        units = problem.tunable.units()
+        return ", ".join(f"{name} = {value:.4g}{' ' + units[name] if units.get(name) else ''}"
+                         for name, value in self.gains.items())
 
 
 def untuned_setup(problem: TuningProblem) -> Setup:
-    """The scenario as given: its own path and gains."""
+    """The scenario as given: its own path and the controller's untuned parameters (FL: the scenario's gains)."""
     scenario = problem.scenario
-    return Setup(scenario.path, io.plain(scenario.k1), io.plain(scenario.k2), "untuned")
+    return Setup(scenario.path, {name: io.plain(value) for name, value in problem.tunable.initial(scenario).items()},
+                 "untuned")
 
 
 def params_setup(problem: TuningProblem, params: dict[str, Any], label: str = "") -> Setup:
     """The :class:`Setup` of a parameter pytree."""
-    gains = _gains(params)
     # Shortest decimals (io.plain): the same float32 values, without float64 noise in what is printed and stored.
-    return Setup(path_from_params(problem, params), io.plain(gains["k1"]), io.plain(gains["k2"]), label)
+    gains = {name: io.plain(value) for name, value in problem.tunable.values(params["gains"]).items()}
+    return Setup(path_from_params(problem, params), gains, label)
 
 
-def infeasibility(problem: TuningProblem, path: Path) -> str | None:
-    """Why ``path`` may not be returned, or None when it may.
+def _follows_reduced_model(plant: Any) -> bool:
+    """Whether the plant turns like the paper's reduced model (its reach is :func:`turning_limit`)."""
+    while plant is not None and hasattr(plant, "plant"):  # wrappers (TorsionalLag) keep the base's reach
+        plant = plant.plant
+    return plant is None or isinstance(plant, ReducedBicycle)
+
+
+def infeasibility(problem: TuningProblem, path: Path, gains: dict[str, float] | None = None) -> str | None:
+    """Why ``path`` (and the controller parameters ``gains``) may not be returned, or None when they may.
 
     A path is feasible when the stiffest plant of the uncertainty
-    (``kappa_min``) can follow it (:func:`~jneedle.scenarios.turning_limit`) and
-    the scenario with this path passes :meth:`~jneedle.scenarios.Scenario.check`
-    (target on the path, entry and target outside the obstacles, finite values).
+    (``kappa_min``) can follow it (the reduced model's
+    :func:`~jneedle.scenarios.turning_limit`; for a 6-DOF plant
+    :func:`~jneedle.scenarios.curvature_limit`, path curvature <= ``kappa_min``)
+    and the scenario with this path passes :meth:`~jneedle.scenarios.Scenario.check`
+    (target on the path, entry and target outside the obstacles, finite
+    values). ``gains``, if given, must make a deployed controller that passes
+    its own ``check`` and ``check_period(dt)``.
     """
     scenario = problem.scenario
     points = [np.asarray(leaf) for leaf in jax.tree.leaves(path)]
     if not all(np.all(np.isfinite(p)) for p in points):
         return "the path has non-finite values"
     kappa_min = float(kappa_range(scenario, problem.uncertainty)[0])
-    limit = turning_limit(path, scenario.q0, kappa_min)
+    if _follows_reduced_model(problem.plant):
+        limit = turning_limit(path, scenario.q0, kappa_min)
+    else:
+        limit = curvature_limit(path, kappa_min)
     if limit is not None:
         return f"out of reach of the stiffest plant (kappa = {kappa_min:.4g} /mm): {limit.message()}"
     try:
@@ -748,6 +805,16 @@ def infeasibility(problem: TuningProblem, path: Path) -> str | None:
             dataclasses.replace(scenario, path=path).check()
     except (ScenarioError, ValueError) as error:
         return str(error)
+    if gains is not None:
+        if not all(math.isfinite(value) for value in gains.values()):
+            return f"the controller's parameters are not finite ({gains})"
+        controller = problem.tunable.build(scenario, gains, surrogate=False)
+        try:
+            controller.check()
+            if hasattr(controller, "check_period"):
+                controller.check_period(scenario.dt)
+        except ValueError as error:
+            return f"the controller is invalid: {error}"
     return None
 
 
@@ -761,7 +828,7 @@ def validate(problem: TuningProblem, setup: Setup, conditions: dict[str, Any]) -
         status ok or reached end: ran without failing, not yet a success of
         :mod:`jneedle.evaluation`) and ``label``.
     """
-    reason = infeasibility(problem, setup.path)
+    reason = infeasibility(problem, setup.path, setup.gains)
     result = _objective_batch(problem, setup.path, setup.controller(problem), conditions)
     values, aux = result["values"], result["aux"]
     objective = float(jnp.mean(values))
@@ -869,7 +936,7 @@ def nonfinite_reason(metrics: dict[str, float], params: dict[str, Any]) -> str |
         return None
     gains = {name: float(value) for name, value in _gains(params).items()}
     if not all(math.isfinite(value) and value > 0 for value in gains.values()):
-        return f"the gains overflowed (k1 = {gains['k1']:.4g} /mm^2, k2 = {gains['k2']:.4g} /mm)"
+        return f"the gains overflowed ({', '.join(f'{name} = {value:.4g}' for name, value in gains.items())})"
     return None
 
 

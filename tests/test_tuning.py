@@ -165,7 +165,7 @@ def _small_problem(batch=2, num_steps=200, k1=0.04, k2=0.4, offset_std=0.5, head
                                    uncertainty=tuning.Uncertainty(offset_std=offset_std, heading_std=heading_std),
                                    weights=objectives.LossWeights(target=0.0), tune="both", batch=batch,
                                    checkpoint=checkpoint)
-    return problem, tuning.initial_params(bezier, k1, k2)
+    return problem, tuning.initial_params(bezier, {"k1": k1, "k2": k2})
 
 
 @pytest.mark.slow

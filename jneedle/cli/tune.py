@@ -1,4 +1,9 @@
-"""Tunes the FL gains k1, k2 and the planned path, robustly over uncertain tissue, with honest before/after.
+"""Tunes a steering controller's parameters and the planned path, robustly over uncertain tissue, with honest before/after.
+
+--controller picks the law: fl (the paper's feedback linearization, gains k1,
+k2; the default), smc (sliding mode, Rucker et al. 2013: look-ahead and hold
+band) or duty (duty cycling: lateral gain, look-ahead, heading correction);
+every one with the same objectives, validation and test batches.
 
 With no arguments: the built-in scenario ``two_obstacles`` (the paper's arc
 around a 10 mm sphere, plus a 3 mm sphere 1 mm from the arc, inside the 2 mm
@@ -11,7 +16,7 @@ Each step estimates the gradient (--estimator: pathwise through a smooth
 surrogate, the default; zeroth-order on the real loop; mixed) or, with
 --estimator random_search, moves to the best of --pairs random candidates. Every --validate-every
 steps the current setup is scored on a fixed validation batch with the real
-controller (the paper's exact law, hard saturation) and checked for reach;
+controller (FL's exact law with hard saturation; the other laws' hard switching) and checked for reach;
 the run returns the best feasible candidate, the untuned scenario included,
 so it never ends worse than its start on validation. Before and after are
 then measured on a separate test batch (--test-batch needles, not used for
@@ -20,7 +25,7 @@ per metric. Writes into --out: config.json, checkpoint.npz (every
 --checkpoint-every steps, atomically), result.json, tuned_scenario.json (the
 selected setup as a ready-to-run scenario file), paths.png and loss.png.
 
-Run: jneedle-tune [--scenario FILE.json|NAME] [--tune both] [--estimator pathwise] [--steps 40] [--batch 8]
+Run: jneedle-tune [--scenario FILE.json|NAME] [--controller fl] [--tune both] [--estimator pathwise] [--steps 40] [--batch 8]
      [--seed 0] [--x64] [--out DIR] [--resume]
 (installed by ``pip install .``), or ``python tuning/optimize_gains.py ...`` from a checkout: the same program.
 
@@ -102,7 +107,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--scenario", metavar="FILE.json|NAME", default="two_obstacles",
                         help="a scenario file (schema: docs/scenario-files.md), a built-in scenario by name (two_obstacles, "
                              "straight_line, obstacle, helix), or planning-SEED (a generated planning problem)")
-    parser.add_argument("--tune", choices=("gains", "path", "both"), default="both", help="what to tune")
+    parser.add_argument("--controller", choices=("fl", "smc", "duty"), default="fl",
+                        help="the law tuned: fl (feedback linearization, k1 and k2), smc (sliding mode: lookahead, "
+                             "tolerance), duty (duty cycling: gain, lookahead, heading_gain); docs/tuning.md")
+    parser.add_argument("--tune", choices=("gains", "path", "both"), default="both",
+                        help="what to tune (gains: the controller's parameters)")
     parser.add_argument("--init", choices=("path", "straight"), default=None,
                         help="start from the scenario's path, or plan from the straight entry-to-target Bezier "
                              "(default: path; straight for a scenario file without a path)")
@@ -118,12 +127,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--val-batch", type=int, default=64, help="validation needles (fixed, for selection)")
     parser.add_argument("--validate-every", type=int, default=2, help="steps between validations")
     parser.add_argument("--test-batch", type=int, default=256, help="held-out test needles for before/after")
-    parser.add_argument("--lr", type=float, default=0.05, help="Adam learning rate of the log-gains" + floats["lr"])
+    parser.add_argument("--lr", type=float, default=0.05, help="Adam learning rate of the controller's log-parameters" + floats["lr"])
     parser.add_argument("--lr-path", type=float, default=0.5,
                         help="Adam learning rate of the control points (mm)" + floats["lr_path"])
     parser.add_argument("--clip", type=float, default=10.0, help="global gradient-norm clip" + floats["clip"])
     parser.add_argument("--sigma-gains", type=float, default=0.05,
-                        help="zeroth-order smoothing scale of the log-gains" + floats["sigma_gains"])
+                        help="zeroth-order smoothing scale of the controller's log-parameters" + floats["sigma_gains"])
     parser.add_argument("--sigma-path", type=float, default=0.5,
                         help="zeroth-order smoothing scale of the control points (mm)" + floats["sigma_path"])
     parser.add_argument("--truncate", type=int, default=200,
@@ -364,15 +373,16 @@ _TERMS = (("tracking", "w_tracking"), ("target", "w_target"), ("clearance", "w_c
           ("saturation", "w_saturation"), ("curvature", "w_curvature"))
 
 
-def progress_line(state, metrics, steps, elapsed, per_step, after_training=0.0) -> str:
+def progress_line(state, metrics, steps, elapsed, per_step, after_training=0.0, gains=("k1", "k2")) -> str:
     """One step's line; the ETA is the remaining steps at ``per_step`` s plus ``after_training`` s
-    (the remaining validations and the held-out test, estimated from the validations so far)."""
+    (the remaining validations and the held-out test, estimated from the validations so far);
+    ``gains``: the names of the controller's parameters in ``metrics``."""
     eta = f"{(steps - state.step) * per_step + after_training:.0f} s" if per_step else "?"
     terms = " + ".join(f"{label} {metrics[key]:.3g}" for label, key in _TERMS if key in metrics)
     alpha = f" alpha {metrics['alpha']:.2f}" if "alpha" in metrics else ""
     return (f"step {state.step:4d}/{steps} loss {metrics['loss']:.4g} = {terms} | |grad| {metrics['grad_norm']:.2e}"
             f"{alpha} | clearance {metrics['clearance']:.2f} mm rmse {metrics['rmse']:.4f} mm "
-            f"target err {metrics['target_error']:.4f} mm | at k1 {metrics['k1']:.4g} k2 {metrics['k2']:.4g} | "
+            f"target err {metrics['target_error']:.4f} mm | at {' '.join(f'{g} {metrics[g]:.4g}' for g in gains)} | "
             f"{elapsed:.0f} s, ETA {eta}")
 
 
@@ -407,7 +417,8 @@ def load_setup(args):
 
 #: Units of the numbers in result.json.
 UNITS = {"target_error, rmse, max_abs_e_y, max_abs_e_z, clearance, margin, target_radius": "mm",
-         "k1": "1/mm^2", "k2": "1/mm", "objective, loss and its terms": "dimensionless (weighted)",
+         "k1": "1/mm^2", "k2": "1/mm", "lookahead": "mm", "tolerance": "rad", "gain": "1/mm",
+         "heading_gain": "fraction in (0, 1)", "objective, loss and its terms": "dimensionless (weighted)",
          "*_rate, success, reached, collided, margin_violated, saturated_fraction": "fraction in [0, 1]",
          "timing_s": "s", "path control points": "mm"}
 
@@ -439,7 +450,7 @@ def _run(args, interrupts: Interrupts) -> int:
         problem, params0 = tuning.problem_from_scenario(
             scenario, uncertainty=uncertainty, weights=weights, tune=args.tune, batch=args.batch,
             degree=args.degree, fix_end=not args.free_end, damping=args.damping, truncate_gradient=args.truncate,
-            init=args.init, sigma_gains=args.sigma_gains, sigma_path=args.sigma_path)
+            init=args.init, sigma_gains=args.sigma_gains, sigma_path=args.sigma_path, controller=args.controller)
     except ValueError as error:
         fail(f"--scenario {args.scenario}: {error}")
     estimator = None if args.estimator == "random_search" else estimators.estimator_from_name(args.estimator,
@@ -448,6 +459,8 @@ def _run(args, interrupts: Interrupts) -> int:
     config = {name: getattr(args, name) for name in (
         "tune", "init", "estimator", "pairs", "batch", "val_batch", "validate_every", "test_batch", "lr", "lr_path",
         "clip", "sigma_gains", "sigma_path", "truncate", "damping", "degree", "free_end", "seed", "x64")}
+    if args.controller != "fl":  # FL runs keep the fingerprint of runs made before --controller (resumable)
+        config["controller"] = args.controller
     fingerprint = _fingerprint(scenario_dict, config)
     config_record = {"fingerprint": fingerprint, "config": config, "scenario": scenario_dict}
     optimizer = tuning.make_optimizer(args.tune, lr_gains=args.lr, lr_path=args.lr_path, clip=args.clip)
@@ -482,7 +495,8 @@ def _run(args, interrupts: Interrupts) -> int:
                 io.write_json_atomic(os.path.join(out, "config.json"), config_record)
 
     per_step_rollouts = (args.pairs + 1) * args.batch if estimator is None else estimator.rollouts(args.batch)
-    print(f"jneedle tuning: scenario {scenario.name!r}, tune {args.tune} (init {args.init}), estimator "
+    print(f"jneedle tuning: scenario {scenario.name!r}, controller {args.controller}, tune {args.tune} "
+          f"(init {args.init}), estimator "
           f"{args.estimator}, {args.steps} steps x {per_step_rollouts} rollouts x {scenario.num_steps} control "
           f"periods, validation {args.val_batch} needles every {args.validate_every} steps, test "
           f"{args.test_batch} needles, {'float64' if args.x64 else 'float32'}, out {out}", flush=True)
@@ -511,6 +525,7 @@ def _run(args, interrupts: Interrupts) -> int:
     else:
         update = tuning.make_update(problem, optimizer, estimator)
 
+    gain_names = tuple(parameter.name for parameter in problem.tunable.parameters)
     timing = {"first_step_s": None}
     last = [time.perf_counter()]
     per_step = [0.0]
@@ -525,7 +540,7 @@ def _run(args, interrupts: Interrupts) -> int:
             per_step[0] = duration if per_step[0] == 0 else 0.8 * per_step[0] + 0.2 * duration
         if state.step % args.print_every == 0 or state.step == args.steps:
             print(progress_line(state, metrics, args.steps, now - started, per_step[0],
-                                after_training(state.step)), flush=True)
+                                after_training(state.step), gain_names), flush=True)
 
     def after_training(step):
         """Seconds still to come besides the steps: validations, and the test (two setups, test_batch needles)."""
@@ -594,21 +609,25 @@ def _run(args, interrupts: Interrupts) -> int:
     keep = 0 if args.no_plots else max(1, scenario.num_steps // 2000)  # rows kept for the figures
     test = tuning.held_out_test(problem, state, test_key, args.test_batch, keep, progress=report_test)
     untuned, comparison = tuning.untuned_setup(problem), test["comparison"]
+    # A scenario file holds FL's gains; another law's tuned parameters are in result.json's "parameters".
+    fl_gains = selected.gains if args.controller == "fl" else {}
     tuned_scenario = scenario_file.scenario_to_dict(
-        dataclasses.replace(scenario, name=f"{scenario.name}-tuned", path=selected.path, k1=selected.k1,
-                                   k2=selected.k2), uncertainty, weights)
+        dataclasses.replace(scenario, name=f"{scenario.name}-tuned", path=selected.path, **fl_gains),
+        uncertainty, weights)
+    law = problem.tunable.description
     result = {
         "units": UNITS,
         "scenario": scenario_dict,
         "config": dict(config, steps=args.steps),
-        "parameters": {"untuned": _describe(untuned), "tuned": dict(_describe(selected), selected=selected.label)},
+        "parameters": {"controller": args.controller, "untuned": _describe(untuned),
+                       "tuned": dict(_describe(selected), selected=selected.label)},
         "selection": {"selected_step": state.best_step, "selected": selected.label,
                       "validation_objective": {"untuned": state.validation[0]["objective"],
                                                "tuned": state.best_objective},
                       "validation_needles": args.val_batch, "validation": list(state.validation)},
         "test": {"needles": args.test_batch,
-                 "untuned": dict(test["summary"]["untuned"], controller="the scenario's path and gains, exact law"),
-                 "tuned": dict(test["summary"]["tuned"], controller="the selected path and gains, exact law"),
+                 "untuned": dict(test["summary"]["untuned"], controller=f"the scenario's path, untuned: {law}"),
+                 "tuned": dict(test["summary"]["tuned"], controller=f"the selected path and parameters: {law}"),
                  "comparison": comparison,
                  "verdicts": {name: entry["verdict"] for name, entry in comparison.items()}},
         "loss_history": list(state.history),
@@ -622,7 +641,7 @@ def _run(args, interrupts: Interrupts) -> int:
         print("plotting ...", flush=True)
         _plots(out, scenario, untuned, selected, state, test["trajectories"]["untuned"],
                test["trajectories"]["tuned"], test["summary"], float(weights.margin))
-    print(f"\nheld-out test batch of {args.test_batch} needles (mm), exact law:")
+    print(f"\nheld-out test batch of {args.test_batch} needles (mm), {law}:")
     print(f"{'':9s} {'objective':>10s} {'worst clear':>11s} {'margin violated':>15s} {'mean target':>11s} "
           f"{'worst target':>12s} {'mean RMSE':>9s} {'reached':>8s} {'collided':>8s} {'success':>8s}")
     for label, summary in (("untuned", result["test"]["untuned"]), ("tuned", result["test"]["tuned"])):
@@ -634,7 +653,7 @@ def _run(args, interrupts: Interrupts) -> int:
     for name, entry in comparison.items():
         print(f"  {name:16s} {entry['difference']:+.4g} [{entry['low']:+.4g}, {entry['high']:+.4g}] "
               f"({entry['better']} is better): {entry['verdict']}")
-    print(f"selected {selected.label}: k1 = {selected.k1:.4g} /mm^2, k2 = {selected.k2:.4g} /mm; wrote "
+    print(f"selected {selected.label}: {selected.describe(problem)}; wrote "
           f"{out}/result.json and {out}/tuned_scenario.json in {result['timing_s']['total']:.0f} s")
     return 0
 
@@ -642,7 +661,7 @@ def _run(args, interrupts: Interrupts) -> int:
 def _describe(setup) -> dict:
     from jneedle import scenario_file
 
-    return {"k1": setup.k1, "k2": setup.k2, "path": scenario_file.path_to_dict(setup.path)}
+    return dict(setup.gains, path=scenario_file.path_to_dict(setup.path))
 
 
 #: The test summary's numbers printed on paths.png, per setup.
@@ -661,7 +680,7 @@ def _plots(out, scenario, untuned, selected, state, before_trajectories, after_t
     from jneedle import io, plotting
 
     labels = ("untuned", f"tuned ({selected.label})")
-    numbers = {label: dict({"k1": setup.k1, "k2": setup.k2}, **{key: summary[key] for key in _FIGURE_NUMBERS})
+    numbers = {label: dict(setup.gains, **{key: summary[key] for key in _FIGURE_NUMBERS})
                for label, setup, summary in zip(labels, (untuned, selected),
                                                  (summaries["untuned"], summaries["tuned"]))}
     needles = summaries["untuned"]["needles"]
