@@ -257,9 +257,9 @@ class TurningLimit:
 
 @jax.jit
 def _path_samples(path: Path, u: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Depth x, the tangent's x component and the curvature at parameters ``u``: both reach checks' samples."""
+    """Depth x, the unit tangent ``(n, 3)`` and the curvature at parameters ``u``: both reach checks' samples."""
     geometry = jax.vmap(path.geometry)(u)
-    return geometry.point[:, 0], geometry.tangent[:, 0], geometry.curvature
+    return geometry.point[:, 0], geometry.tangent, geometry.curvature
 
 
 def turning_limit(path: Path, q0: Any, kappa: float, num_samples: int = 513,
@@ -285,8 +285,11 @@ def turning_limit(path: Path, q0: Any, kappa: float, num_samples: int = 513,
     q0 = np.asarray(q0, dtype=float)
     u_min, u_max = (float(x) for x in path.domain)
     u = np.linspace(u_min, u_max, num_samples)
-    depth, cosine, _ = (np.asarray(x, dtype=float) for x in _path_samples(path, jnp.asarray(u)))
-    path_angle = np.arccos(np.clip(cosine, -1.0, 1.0))
+    depth, tangent, _ = (np.asarray(x, dtype=float) for x in _path_samples(path, jnp.asarray(u)))
+    # atan2 of the components, not arccos of the x component: near the axis arccos multiplies a float32
+    # tangent's rounding by 1/sin(angle) (1.2e-6 rad at 0.05 rad, past the tolerance, for a path that
+    # starts exactly along the heading).
+    path_angle = np.arctan2(np.hypot(tangent[:, 1], tangent[:, 2]), tangent[:, 0])
     sine = np.clip(abs(math.sin(q0[4])) + kappa * (depth - q0[0]), -1.0, 1.0)
     needle_angle = np.arcsin(sine)
     bad = np.nonzero(path_angle > needle_angle + tolerance)[0]

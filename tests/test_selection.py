@@ -142,10 +142,35 @@ def test_planning_problems_are_hard_for_the_straight_start_and_have_a_feasible_d
     np.testing.assert_array_equal(np.asarray(again.detour.control_points), np.asarray(problem.detour.control_points))
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_6dof_planning_problems_have_a_detour_a_real_needle_can_follow(seed):
+    """reach="6dof": the detour bends less than the stiffest needle (less the reach margin), clears by 3 mm."""
+    problem = planning.planning_problem(seed, reach="6dof")
+    scenario = problem.scenario
+    assert scenario.name == f"planning-6dof-{seed}" and 1 <= len(scenario.obstacles) <= 3
+    kappa_min = float(scenario.kappa) * 0.9 * 0.9  # kappa_spread and reach_margin, 10 % each
+    assert jneedle.curvature_limit(problem.detour, kappa_min) is None
+    straight = np.asarray(scenario.path.sample(4001))
+    detour = np.asarray(problem.detour.sample(4001))
+    for sphere in scenario.obstacles:
+        centre, radius = np.asarray(sphere.center), float(sphere.radius)
+        assert np.min(np.linalg.norm(straight - centre, axis=1)) - radius <= 0.5 + 1e-9
+        assert np.min(np.linalg.norm(detour - centre, axis=1)) - radius >= planning.DETOUR_CLEARANCE - 1e-3
+    # Within the 6-DOF tuner's reach; the reduced model's (much wider elsewhere) is not guaranteed here.
+    tuner, _ = tuning.problem_from_scenario(dataclasses.replace(scenario, path=problem.detour), tune="gains",
+                                            batch=2, plant=jneedle.Unicycle())
+    assert tuning.infeasibility(tuner, problem.detour) is None
+    # The reduced-model problems' detours are not: they bend 6 to 15 times more.
+    reduced = planning.planning_problem(seed)
+    assert jneedle.curvature_limit(reduced.detour, kappa_min) is not None
+
+
 def test_planning_problem_rejects_a_bad_seed():
     for seed in (-1, 1.5, True):
         with pytest.raises(ValueError, match="`seed`"):
             planning.planning_problem(seed)
+    with pytest.raises(ValueError, match=r"`reach` must be one of \('reduced', '6dof'\), got 'unicycle'"):
+        planning.planning_problem(0, reach="unicycle")
 
 
 def test_straight_init_needs_a_path_to_tune():

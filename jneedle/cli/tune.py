@@ -106,7 +106,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = _Parser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--scenario", metavar="FILE.json|NAME", default="two_obstacles",
                         help="a scenario file (schema: docs/scenario-files.md), a built-in scenario by name (two_obstacles, "
-                             "straight_line, obstacle, helix), or planning-SEED (a generated planning problem)")
+                             "straight_line, obstacle, helix), or planning-SEED (a generated planning problem; "
+                             "planning-6dof-SEED: one within a real needle's reach)")
     parser.add_argument("--controller", choices=("fl", "smc", "duty"), default="fl",
                         help="the law tuned: fl (feedback linearization, k1 and k2), smc (sliding mode: lookahead, "
                              "tolerance), duty (duty cycling: gain, lookahead, heading_gain); docs/tuning.md")
@@ -404,10 +405,12 @@ def load_setup(args):
     if args.scenario in built_in:
         return built_in[args.scenario], tuning.Uncertainty(), tuning.LossWeights(), True
     if args.scenario.startswith("planning-"):
-        seed = args.scenario[len("planning-"):]
+        reach = "6dof" if args.scenario.startswith("planning-6dof-") else "reduced"
+        seed = args.scenario[len("planning-6dof-" if reach == "6dof" else "planning-"):]
         if not seed.isdigit():
-            fail(f"--scenario {args.scenario!r}: planning-SEED needs an integer seed >= 0")
-        return planning.planning_problem(int(seed)).scenario, tuning.Uncertainty(), tuning.LossWeights(), True
+            fail(f"--scenario {args.scenario!r}: planning-SEED (or planning-6dof-SEED) needs an integer seed >= 0")
+        return (planning.planning_problem(int(seed), reach=reach).scenario, tuning.Uncertainty(),
+                tuning.LossWeights(), True)
     try:
         setup = scenario_file.load_scenario(args.scenario)
     except scenario_file.ScenarioFileError as error:
