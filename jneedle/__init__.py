@@ -23,7 +23,7 @@ The library never enables float64 by itself: call
 
 from jneedle import (checkpoints, closed_loop, control, duty_cycling, ekf, frenet, io, metrics, model, numerics,
                      objectives, obstacles, paths, plants, rotations, scenario_file, scenarios, se3, sensing,
-                     sliding_mode, state_estimation, tuning)
+                     sliding_mode, state_estimation, tunable, tuning)
 from jneedle.closed_loop import Status, Trajectory, shard_batch, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.duty_cycling import DutyCycling
@@ -130,6 +130,7 @@ __all__ = [
     "step",
     "tip_direction",
     "tracking_metrics",
+    "tunable",
     "tuning",
     "turning_limit",
 ]

@@ -121,18 +121,24 @@ def test_straight_planning_start_leaves_along_the_heading_and_ends_at_the_target
         np.testing.assert_allclose(np.linalg.norm(np.cross(offset, segment)), 0.0, atol=1e-9)
 
 
-@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
-@pytest.mark.parametrize("seed", range(8))
-def test_planning_problems_are_hard_for_the_straight_start_and_have_a_feasible_detour(seed):
-    problem = planning.planning_problem(seed)
+def _assert_start_is_hard_and_detour_clear(problem, straight_gap):
+    """1 to 3 spheres, each within ``straight_gap`` mm of the straight start, each cleared by the detour."""
     scenario = problem.scenario
     assert 1 <= len(scenario.obstacles) <= 3
     straight = np.asarray(scenario.path.sample(4001))
     detour = np.asarray(problem.detour.sample(4001))
     for sphere in scenario.obstacles:
         centre, radius = np.asarray(sphere.center), float(sphere.radius)
-        assert np.min(np.linalg.norm(straight - centre, axis=1)) - radius <= 1.0 + 1e-9
+        assert np.min(np.linalg.norm(straight - centre, axis=1)) - radius <= straight_gap + 1e-9
         assert np.min(np.linalg.norm(detour - centre, axis=1)) - radius >= planning.DETOUR_CLEARANCE - 1e-3
+
+
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
+@pytest.mark.parametrize("seed", range(8))
+def test_planning_problems_are_hard_for_the_straight_start_and_have_a_feasible_detour(seed):
+    problem = planning.planning_problem(seed)
+    scenario = problem.scenario
+    _assert_start_is_hard_and_detour_clear(problem, straight_gap=1.0)
     tuner, _ = tuning.problem_from_scenario(scenario, batch=2, init="straight")
     assert tuning.infeasibility(tuner, problem.detour) is None
     # the detour is within the tuner's reach constraint, margin included
@@ -147,15 +153,10 @@ def test_6dof_planning_problems_have_a_detour_a_real_needle_can_follow(seed):
     """reach="6dof": the detour bends less than the stiffest needle (less the reach margin), clears by 3 mm."""
     problem = planning.planning_problem(seed, reach="6dof")
     scenario = problem.scenario
-    assert scenario.name == f"planning-6dof-{seed}" and 1 <= len(scenario.obstacles) <= 3
+    assert scenario.name == f"planning-6dof-{seed}"
     kappa_min = float(scenario.kappa) * 0.9 * 0.9  # kappa_spread and reach_margin, 10 % each
     assert jneedle.curvature_limit(problem.detour, kappa_min) is None
-    straight = np.asarray(scenario.path.sample(4001))
-    detour = np.asarray(problem.detour.sample(4001))
-    for sphere in scenario.obstacles:
-        centre, radius = np.asarray(sphere.center), float(sphere.radius)
-        assert np.min(np.linalg.norm(straight - centre, axis=1)) - radius <= 0.5 + 1e-9
-        assert np.min(np.linalg.norm(detour - centre, axis=1)) - radius >= planning.DETOUR_CLEARANCE - 1e-3
+    _assert_start_is_hard_and_detour_clear(problem, straight_gap=0.5)
     # Within the 6-DOF tuner's reach; the reduced model's (much wider elsewhere) is not guaranteed here.
     tuner, _ = tuning.problem_from_scenario(dataclasses.replace(scenario, path=problem.detour), tune="gains",
                                             batch=2, plant=jneedle.Unicycle())
