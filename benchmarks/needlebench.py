@@ -2,7 +2,8 @@ r"""NeedleBench: FL against sliding mode against duty cycling, on the same needl
 
 Three steering laws run the same needles through every scenario, on two plants
 and behind two sensors, with their published or documented defaults
-("untuned" columns; tuned columns: pending the tuner's ``--controller`` option):
+(untuned rows) and with the parameters the tuner (:mod:`jneedle.tuning`, ``--controller``) finds on
+training needles of its own (tuned rows, scored on the table's needles with paired intervals):
 
 * controllers: ``fl`` (the scenario's :class:`jneedle.control.FLController`,
   its gains), ``smc`` (:class:`jneedle.sliding_mode.SlidingMode` of Rucker et al.
@@ -15,8 +16,9 @@ and behind two sensors, with their published or documented defaults
   (``Imaging.from_rates(dt, rate_hz=20, latency_s=0.1, noise_std=0.1)``: 20 Hz,
   100 ms, 0.1 mm, one key per needle);
 * scenarios: the paper's three, ``two_obstacles``, ``examples/scenarios/vessel.json``
-  and the generated planning problems ``planning-0`` ... ``planning-7``
-  (:func:`jneedle.planning.planning_problem`) on their known feasible detour
+  the generated planning problems ``planning-0`` ... ``planning-7``
+  (:func:`jneedle.planning.planning_problem`) and four within a real needle's reach,
+  ``planning-6dof-0`` ... ``-3`` (``reach="6dof"``), on their known feasible detour
   (``--planning-path straight``: on the tuner's straight start, which cuts the obstacles).
 
 **Common random numbers.** Per scenario one batch of needles is drawn once, by
@@ -64,6 +66,7 @@ import math
 import multiprocessing
 import os
 import platform
+import re
 import resource
 import shlex
 import shutil
@@ -74,12 +77,12 @@ CONTROLLERS = ("fl", "smc", "duty")
 PLANTS = ("ReducedBicycle", "Unicycle")
 SENSORS = ("ideal", "imaging")
 PAPER = ("straight_line", "obstacle", "helix")
-DEFAULT_SCENARIOS = PAPER + ("two_obstacles", "vessel") + tuple(f"planning-{seed}" for seed in range(8))
+DEFAULT_SCENARIOS = (PAPER + ("two_obstacles", "vessel") + tuple(f"planning-{seed}" for seed in range(8))
+                     + tuple(f"planning-6dof-{seed}" for seed in range(4)))
 QUICK_SCENARIOS = ("obstacle", "two_obstacles")
 VESSEL_FILE = os.path.join("examples", "scenarios", "vessel.json")
 TARGET_RADIUS = 0.5  # mm, jneedle.evaluation's default
 FIGURE_SCENARIO = "helix"  # the figure copied next to the JSON for docs/needlebench.md
-TUNED = "pending the tuner's --controller option"
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -174,31 +177,32 @@ def load_scenarios(names, planning_path="detour"):
     from jneedle import objectives, planning, scenario_file, scenarios, tuning
 
     built_in = scenarios.tuning_scenarios()
-    margin = float(objectives.LossWeights().margin)
+    default_weights = objectives.LossWeights()
     out = {}
     for name in names:
         note = ""
         if name in built_in:
-            scenario, uncertainty, weight = built_in[name], tuning.Uncertainty(), margin
+            scenario, uncertainty, weights = built_in[name], tuning.Uncertainty(), default_weights
         elif name == "vessel":
             setup = scenario_file.load_scenario(os.path.join(ROOT, VESSEL_FILE))
             scenario = dataclasses.replace(setup.scenario, path=elevate(setup.scenario.path))
-            uncertainty, weight = setup.uncertainty, float(setup.weights.margin)
+            uncertainty, weights = setup.uncertainty, setup.weights
             note = "degree-4 Bezier raised to degree 5 (the same curve)"
-        elif name.startswith("planning-") and name[len("planning-"):].isdigit():
-            problem = planning.planning_problem(int(name[len("planning-"):]))
+        elif (match := re.fullmatch(r"planning-(6dof-)?(\d+)", name)):
+            problem = planning.planning_problem(int(match.group(2)), reach="6dof" if match.group(1) else "reduced")
             scenario = problem.scenario
             if planning_path == "detour":
                 scenario = dataclasses.replace(scenario, path=problem.detour)
                 note = "on its known feasible detour"
             else:
                 note = "on the tuner's straight start"
-            uncertainty, weight = tuning.Uncertainty(), margin
+            uncertainty, weights = tuning.Uncertainty(), default_weights
         else:
             raise SystemExit(f"needlebench: unknown scenario {name!r} (known: {', '.join(DEFAULT_SCENARIOS)})")
         scenario.check()
         uncertainty.check(scenario)
-        out[name] = dict(scenario=scenario, uncertainty=uncertainty, margin=weight, group=name, note=note)
+        out[name] = dict(scenario=scenario, uncertainty=uncertainty, weights=weights, margin=float(weights.margin),
+                         group=name, note=note)
     if "two_obstacles" in out and "obstacle" in out:
         out["two_obstacles"]["group"] = "obstacle"
         out["two_obstacles"]["note"] = "the obstacle scenario's needles and trajectories, its own obstacles"
@@ -223,12 +227,17 @@ def draw_conditions(specs, needles, seed):
     for index, name in enumerate(groups):
         spec = specs[name]
         # Keys from the scenario's place in the default list, so that a subset draws the same needles.
-        place = DEFAULT_SCENARIOS.index(name) if name in DEFAULT_SCENARIOS else 100 + index
+        place = scenario_place(name, index)
         drawn = tuning.sample_conditions(jax.random.fold_in(jax.random.key(seed), place), spec["scenario"],
                                          spec["uncertainty"], needles)
         key = jax.random.key_data(jax.random.fold_in(jax.random.key(seed + 1), place))
         out[name] = dict(q0=np.asarray(drawn["q0"]), kappa=np.asarray(drawn["kappa"]), key=np.asarray(key))
     return out
+
+
+def scenario_place(name, index):
+    """A scenario's stream of random numbers: its place in the default list (a subset draws the same needles)."""
+    return DEFAULT_SCENARIOS.index(name) if name in DEFAULT_SCENARIOS else 100 + index
 
 
 def digest(*arrays) -> str:
@@ -241,17 +250,12 @@ def digest(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
-def make_controller(name, scenario):
-    from jneedle.duty_cycling import DutyCycling
-    from jneedle.sliding_mode import SlidingMode
+def make_controller(name, scenario, gains=None):
+    """The deployed controller ``name`` with ``gains`` (the tuner's physical parameters), default its untuned ones."""
+    from jneedle.tunable import get_tunable
 
-    if name == "fl":
-        return scenario.controller()
-    if name == "smc":
-        return SlidingMode(kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max)
-    if name == "duty":
-        return DutyCycling(kappa_hat=scenario.kappa_hat, omega_max=scenario.omega_max)
-    raise ValueError(name)
+    family = get_tunable(name)
+    return family.build(scenario, family.initial(scenario) if gains is None else gains, surrogate=False)
 
 
 def make_plant(name):
@@ -266,6 +270,80 @@ def make_sensor(name, scenario):
     if name == "ideal":
         return sensing.PerfectSensor()
     return sensing.Imaging.from_rates(dt=float(scenario.dt), rate_hz=20.0, latency_s=0.1, noise_std=0.1)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The tuned columns: the tuner (jneedle.tuning, --controller) on training needles of its own.
+
+#: The tuner's budget per controller x plant x scenario (``--quick``: QUICK_TUNER). Random search: ``steps``
+#: steps of ``population`` candidates and the incumbent on ``batch`` fresh needles each; validation on
+#: ``val_batch`` fixed needles every ``validate_every`` steps, the untuned parameters the first candidate.
+TUNER = dict(estimator="random_search", population=4, batch=8, steps=12, val_batch=32, validate_every=4, lr=0.1)
+QUICK_TUNER = dict(TUNER, population=1, batch=2, steps=1, val_batch=4, validate_every=1)
+#: The tuner's needles come from ``key(seed + TUNING_SEED_OFFSET)``, the table's from ``key(seed)`` and
+#: ``key(seed + 1)``: no needle the table is scored on was used for training or selection.
+TUNING_SEED_OFFSET = 1000
+
+
+def tune_task(task):
+    """Tunes one controller's parameters on one plant, for every scenario; returns ``{scenario: record}``.
+
+    Gains only (the path is the scenario's, the same for every controller), ideal sensor, the scenario's
+    uncertainty and weights, the horizon the table runs. A path beyond the plant's reach
+    (:func:`jneedle.tuning.infeasibility`: for the 6-DOF needle its curvature) is not tuned: the record says why.
+    """
+    import jax
+
+    from jneedle import tuning
+
+    controller_name, plant_name = task["cell"]
+    settings = task["tuner"]
+    cache_key = (tuple(task["scenarios"]), task["planning_path"])
+    if cache_key not in _SPECS:
+        _SPECS[cache_key] = load_scenarios(*cache_key)
+    records = {}
+    for index, (name, spec) in enumerate(_SPECS[cache_key].items()):
+        if task["tune_scenarios"] is not None and name not in task["tune_scenarios"]:
+            continue
+        started, compiled = time.perf_counter(), _COMPILE_SECONDS[0]
+        scenario = dataclasses.replace(spec["scenario"],
+                                       num_steps=horizon(spec["scenario"], task["save_every"], task["max_steps"]))
+        plant = None if plant_name == "ReducedBicycle" else make_plant(plant_name)
+        problem, params = tuning.problem_from_scenario(scenario, uncertainty=spec["uncertainty"],
+                                                       weights=spec["weights"], tune="gains",
+                                                       batch=settings["batch"], controller=controller_name,
+                                                       plant=plant)
+        untuned = tuning.untuned_setup(problem)
+        reason = tuning.infeasibility(problem, scenario.path, untuned.gains)
+        record = dict(untuned=untuned.gains, gains=None, reason=reason)
+        if reason is None:
+            key = jax.random.fold_in(jax.random.key(task["seed"] + TUNING_SEED_OFFSET), scenario_place(name, index))
+            train_key, validation_key = jax.random.split(key)
+            needles = tuning.sample_conditions(validation_key, scenario, spec["uncertainty"], settings["val_batch"])
+            if settings["estimator"] == "random_search":
+                update, opt_state = tuning.make_random_search_update(problem, settings["population"]), ()
+            else:
+                optimizer = tuning.make_optimizer("gains", lr_gains=settings["lr"])
+                update, opt_state = tuning.make_update(problem, optimizer), optimizer.init(params)
+            state = tuning.initial_state(problem, params, opt_state, needles)
+            state = tuning.optimize(update, state, steps=settings["steps"], key=train_key,
+                                    validate_fn=tuning.validation_fn(problem, needles),
+                                    validate_every=settings["validate_every"])
+            try:
+                selected = tuning.selected_setup(problem, state)
+                record.update(gains=selected.gains, selected=selected.label)
+            except tuning.NoFeasibleCandidate as error:
+                record.update(reason=str(error))
+            record.update(validation_untuned=state.validation[0]["objective"],
+                          validation_tuned=state.best_objective)
+        record.update(seconds=round(time.perf_counter() - started, 2),
+                      compile_s=round(_COMPILE_SECONDS[0] - compiled, 2))
+        records[name] = record
+        what = (f"{record.get('selected')}: " + ", ".join(f"{k} {v:.4g}" for k, v in record["gains"].items())
+                if record["gains"] else f"not tuned ({record['reason'][:60]})")
+        print(f"  tuned {controller_name:4s} {plant_name:14s} {name:14s} {record['seconds']:6.1f} s: {what}",
+              flush=True)
+    return dict(cell=task["cell"], records=records)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -295,9 +373,27 @@ def _percentile(values, q):
     return float(np.percentile(values, q)) if values.size else float("nan")
 
 
-def run_task(task):
-    """Runs one (controller, plant, sensor) over every scenario group; returns cells and distance bands."""
+def _run_batch(task, scenario, controller, conditions):
+    """One batch: ``(trajectories, wall s after compile, compile s)``."""
     import jax
+
+    controller_name, plant_name, sensor_name = task["cell"]
+    q0 = jax.numpy.asarray(conditions["q0"])  # drawn in the run's precision
+    kappa = jax.numpy.asarray(conditions["kappa"])
+    key = jax.random.wrap_key_data(jax.numpy.asarray(conditions["key"]))
+    steps = horizon(scenario, task["save_every"], task["max_steps"])
+    compiled_before = _COMPILE_SECONDS[0]
+    clock = time.perf_counter()
+    trajectories = scenario.run(controller=instrumented_class()(inner=controller), q0=q0, kappa=kappa,
+                                num_steps=steps, save_every=task["save_every"], plant=make_plant(plant_name),
+                                sensor=make_sensor(sensor_name, scenario), key=key)
+    jax.block_until_ready(trajectories)
+    compile_seconds = _COMPILE_SECONDS[0] - compiled_before
+    return trajectories, time.perf_counter() - clock - compile_seconds, compile_seconds
+
+
+def _score(task, spec, trajectories, conditions, wall, compile_seconds, shared_run, setting):
+    """``(cell dict, Outcomes, distance bands)`` of one scenario's batch."""
     import numpy as np
 
     from jneedle import evaluation
@@ -305,70 +401,79 @@ def run_task(task):
     from jneedle.plotting import distance_bands
 
     controller_name, plant_name, sensor_name = task["cell"]
+    member = spec["scenario"]
+    rotation = np.asarray(trajectories.u2[:, -1], float) / (2 * math.pi)
+    saturated = np.asarray(trajectories.omega_raw[:, -1], float)
+    clock, compiled = time.perf_counter(), _COMPILE_SECONDS[0]
+    result = evaluation.batch_outcomes(member.path, trajectories, target=member.target, obstacles=member.obstacles,
+                                       omega_max=float(member.omega_max), margin=spec["margin"],
+                                       target_radius=TARGET_RADIUS)
+    evaluation_seconds, evaluation_compile = time.perf_counter() - clock, _COMPILE_SECONDS[0] - compiled
+    has_obstacles = len(member.obstacles) > 0
+    cell = dict(
+        controller=controller_name, plant=plant_name, sensor=sensor_name, scenario=spec["name"],
+        setting=setting, needles=int(trajectories.distance.shape[0]),
+        num_steps=horizon(member, task["save_every"], task["max_steps"]),
+        rmse_median=_percentile(result.rmse, 50), rmse_p95=_percentile(result.rmse, 95),
+        target_error_median=_percentile(result.target_error, 50),
+        clearance_min=float(np.min(result.clearance)) if has_obstacles else None,
+        margin=spec["margin"] if has_obstacles else None,
+        margin_violated=float(np.mean(result.margin_violated)) if has_obstacles else None,
+        success=float(np.mean(result.success)), reached=float(np.mean(result.reached)),
+        collided=float(np.mean(result.collided)) if has_obstacles else None,
+        reached_no_collision=float(np.mean(result.reached * (1 - result.collided))),
+        turns_median=_percentile(rotation, 50), saturated_median=_percentile(saturated, 50),
+        wall_s=round(wall, 3), compile_s=round(compile_seconds, 3), shared_run=shared_run,
+        evaluation_s=round(evaluation_seconds, 3), evaluation_compile_s=round(evaluation_compile, 3),
+        statuses={status.name: int(np.sum(result.status == status)) for status in Status
+                  if np.any(result.status == status)},
+        inputs_digest=digest(conditions["q0"], conditions["kappa"], conditions["key"]),
+        observed_starts_digest=digest(np.asarray(trajectories.state[:, 0, :4])),
+    )
+    edges = np.linspace(float(np.asarray(member.q0)[0]), float(member.target_depth), 57)
+    found = distance_bands(np.asarray(trajectories.state[..., 0]), np.asarray(trajectories.distance),
+                           np.asarray(trajectories.active), bins=edges, statistic="max")
+    return cell, result, {k: np.asarray(found[k]).tolist() for k in ("centers", "median", "low", "high")}
+
+
+#: The metrics of the tuned-vs-untuned paired comparison on the table's needles.
+COMPARED = ("rmse", "target_error", "success", "margin_violated")
+
+
+def run_task(task):
+    """Runs one (controller, plant, sensor) over every scenario group, untuned and tuned; cells and bands.
+
+    The tuned controller of a scenario (``task["tuned"]``: its parameters, or none) runs the same needles
+    as the untuned one, on that scenario alone (``two_obstacles`` has parameters of its own).
+    """
+    from jneedle import evaluation
+
+    controller_name, plant_name, sensor_name = task["cell"]
     cache_key = (tuple(task["scenarios"]), task["planning_path"])
     if cache_key not in _SPECS:
         _SPECS[cache_key] = load_scenarios(*cache_key)
     specs = _SPECS[cache_key]
-    Instrumented = instrumented_class()
     cells, bands = [], {}
     for group in [name for name, spec in specs.items() if spec["group"] == name]:
-        spec, conditions = specs[group], task["conditions"][group]
-        scenario = spec["scenario"]
-        q0 = jax.numpy.asarray(conditions["q0"])  # drawn in the run's precision
-        kappa = jax.numpy.asarray(conditions["kappa"])
-        key = jax.random.wrap_key_data(jax.numpy.asarray(conditions["key"]))
-        controller = Instrumented(inner=make_controller(controller_name, scenario))
-        steps = horizon(scenario, task["save_every"], task["max_steps"])
-        compiled_before = _COMPILE_SECONDS[0]
-        clock = time.perf_counter()
-        trajectories = scenario.run(controller=controller, q0=q0, kappa=kappa, num_steps=steps,
-                                    save_every=task["save_every"], plant=make_plant(plant_name),
-                                    sensor=make_sensor(sensor_name, scenario), key=key)
-        jax.block_until_ready(trajectories)
-        wall = time.perf_counter() - clock
-        compile_seconds = _COMPILE_SECONDS[0] - compiled_before
-        rotation = np.asarray(trajectories.u2[:, -1], float) / (2 * math.pi)
-        saturated = np.asarray(trajectories.omega_raw[:, -1], float)
-        observed = digest(np.asarray(trajectories.state[:, 0, :4]))
-        inputs = digest(conditions["q0"], conditions["kappa"], conditions["key"])
-        depth = np.asarray(trajectories.state[..., 0])
-        distance = np.asarray(trajectories.distance)
-        active = np.asarray(trajectories.active)
-        start_x = float(np.asarray(scenario.q0)[0])
-        members = [name for name, other in specs.items() if other["group"] == group]
-        for name in members:
-            member = specs[name]["scenario"]
-            clock = time.perf_counter()
-            compiled = _COMPILE_SECONDS[0]
-            result = evaluation.batch_outcomes(member.path, trajectories, target=member.target,
-                                               obstacles=member.obstacles, omega_max=float(member.omega_max),
-                                               margin=specs[name]["margin"], target_radius=TARGET_RADIUS)
-            evaluation_seconds = time.perf_counter() - clock
-            evaluation_compile = _COMPILE_SECONDS[0] - compiled
-            has_obstacles = len(member.obstacles) > 0
-            cells.append(dict(
-                controller=controller_name, plant=plant_name, sensor=sensor_name, scenario=name,
-                setting="untuned", needles=int(q0.shape[0]), num_steps=steps,
-                rmse_median=_percentile(result.rmse, 50), rmse_p95=_percentile(result.rmse, 95),
-                target_error_median=_percentile(result.target_error, 50),
-                clearance_min=float(np.min(result.clearance)) if has_obstacles else None,
-                margin=specs[name]["margin"] if has_obstacles else None,
-                margin_violated=float(np.mean(result.margin_violated)) if has_obstacles else None,
-                success=float(np.mean(result.success)), reached=float(np.mean(result.reached)),
-                collided=float(np.mean(result.collided)) if has_obstacles else None,
-                reached_no_collision=float(np.mean(result.reached * (1 - result.collided))),
-                turns_median=_percentile(rotation, 50), saturated_median=_percentile(saturated, 50),
-                wall_s=round(wall - compile_seconds, 3), compile_s=round(compile_seconds, 3),
-                shared_run=None if name == group else group,
-                evaluation_s=round(evaluation_seconds, 3), evaluation_compile_s=round(evaluation_compile, 3),
-                statuses={status.name: int(np.sum(result.status == status)) for status in Status
-                          if np.any(result.status == status)},
-                inputs_digest=inputs, observed_starts_digest=observed,
-            ))
-            edges = np.linspace(start_x, float(member.target_depth), 57)
-            found = distance_bands(depth, distance, active, bins=edges, statistic="max")
-            bands[name] = {k: np.asarray(found[k]).tolist() for k in ("centers", "median", "low", "high")}
-        print(f"  {controller_name:4s} {plant_name:14s} {sensor_name:7s} {group:14s} {wall - compile_seconds:6.1f} s "
+        conditions = task["conditions"][group]
+        trajectories, wall, compile_seconds = _run_batch(task, specs[group]["scenario"], make_controller(
+            controller_name, specs[group]["scenario"]), conditions)
+        for name in [name for name, other in specs.items() if other["group"] == group]:
+            spec = dict(specs[name], name=name)
+            cell, untuned, bands[name] = _score(task, spec, trajectories, conditions, wall, compile_seconds,
+                                                None if name == group else group, "untuned")
+            cells.append(cell)
+            gains = task["tuned"].get(name)
+            if gains is None:
+                continue
+            tuned_trajectories, tuned_wall, tuned_compile = _run_batch(
+                task, spec["scenario"], make_controller(controller_name, spec["scenario"], gains), conditions)
+            cell, tuned, bands[f"{name}/tuned"] = _score(task, spec, tuned_trajectories, conditions, tuned_wall,
+                                                         tuned_compile, None, "tuned")
+            comparison = evaluation.compare(untuned, tuned)
+            cell.update(gains=gains, comparison={k: comparison[k] for k in COMPARED if k in comparison})
+            cells.append(cell)
+        print(f"  {controller_name:4s} {plant_name:14s} {sensor_name:7s} {group:14s} {wall:6.1f} s "
               f"+ compile {compile_seconds:5.1f} s", flush=True)
     return dict(cell=task["cell"], cells=cells, bands=bands)
 
@@ -389,22 +494,41 @@ def fmt(value, digits=3, percent=False):
     return f"{value:.{digits}g}"
 
 
-TABLE_HEADER = ("| scenario | plant | sensor | controller | RMSE median | RMSE p95 | target error median | "
-                "worst clearance | margin violated | success | turns | time saturated | wall s |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+TABLE_HEADER = ("| scenario | plant | sensor | controller | setting | RMSE median | RMSE p95 | target error median | "
+                "worst clearance | margin violated | success | turns | time saturated | wall s | "
+                "tuned - untuned, paired 95 % |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+SETTINGS = ("untuned", "tuned")
+
+
+def _setting(cell):
+    return cell.get("setting", "untuned")
+
+
+def paired_text(cell):
+    """``RMSE -0.012 [-0.015, -0.009] mm, success +3 % [0, 6]``: the tuned cell's paired intervals."""
+    parts = []
+    for name, label, scale, unit in (("rmse", "RMSE", 1, " mm"), ("success", "success", 100, " %")):
+        entry = (cell.get("comparison") or {}).get(name)
+        if entry is None:
+            continue
+        word = {"improved": "better", "worse": "worse"}.get(entry["verdict"], "n.s.")
+        parts.append(f"{label} {scale * entry['difference']:+.3g} [{scale * entry['low']:+.3g}, "
+                     f"{scale * entry['high']:+.3g}]{unit} {word}")
+    return ", ".join(parts) or "-"
 
 
 def table_rows(cells, scenario_order):
     order = {name: i for i, name in enumerate(scenario_order)}
     rows = []
     key = lambda c: (order[c["scenario"]], PLANTS.index(c["plant"]), SENSORS.index(c["sensor"]),  # noqa: E731
-                     CONTROLLERS.index(c["controller"]))
+                     SETTINGS.index(_setting(c)), CONTROLLERS.index(c["controller"]))
     best = {}
     for c in cells:
-        group = (c["scenario"], c["plant"], c["sensor"])
+        group = (c["scenario"], c["plant"], c["sensor"], _setting(c))
         best.setdefault(group, []).append(c)
     for c in sorted(cells, key=key):
-        group = best[(c["scenario"], c["plant"], c["sensor"])]
+        group = best[(c["scenario"], c["plant"], c["sensor"], _setting(c))]
         lowest = min(o["rmse_median"] for o in group)
         highest = max(o["success"] for o in group)
         rmse = fmt(c["rmse_median"])
@@ -412,19 +536,27 @@ def table_rows(cells, scenario_order):
         success = fmt(c["success"], percent=True)
         success = f"**{success}**" if c["success"] == highest and highest > 0 and len(group) > 1 else success
         wall = f"{c['wall_s']:.1f}" + (" (shared)" if c["shared_run"] else "")
-        rows.append(f"| {c['scenario']} | {c['plant']} | {c['sensor']} | {c['controller']} | {rmse} | "
-                    f"{fmt(c['rmse_p95'])} | {fmt(c['target_error_median'])} | {fmt(c['clearance_min'])} | "
+        rows.append(f"| {c['scenario']} | {c['plant']} | {c['sensor']} | {c['controller']} | {_setting(c)} | "
+                    f"{rmse} | {fmt(c['rmse_p95'])} | {fmt(c['target_error_median'])} | {fmt(c['clearance_min'])} | "
                     f"{fmt(c['margin_violated'], percent=True)} | {success} | {fmt(c['turns_median'])} | "
-                    f"{fmt(c['saturated_median'], percent=True)} | {wall} |")
+                    f"{fmt(c['saturated_median'], percent=True)} | {wall} | {paired_text(c)} |")
     return rows
 
 
-def summary_rows(cells):
-    """Per plant x sensor x controller: mean success over scenarios, scenarios where it is best."""
+def summary_rows(cells, setting="untuned"):
+    """Per plant x sensor x controller: mean success over scenarios, scenarios where it is best.
+
+    ``setting="tuned"``: over the scenarios where every controller has a tuned cell.
+    """
     rows = []
     for plant in PLANTS:
         for sensor in SENSORS:
-            chosen = [c for c in cells if c["plant"] == plant and c["sensor"] == sensor]
+            chosen = [c for c in cells if c["plant"] == plant and c["sensor"] == sensor and _setting(c) == setting]
+            counts = {}
+            for c in chosen:
+                counts[c["scenario"]] = counts.get(c["scenario"], 0) + 1
+            complete = max(counts.values(), default=0)
+            chosen = [c for c in chosen if counts[c["scenario"]] == complete]
             scenarios = sorted({c["scenario"] for c in chosen})
             if not scenarios:
                 continue
@@ -443,19 +575,19 @@ def summary_rows(cells):
                 success = sum(c["success"] for c in mine.values()) / len(mine)
                 rmse = sorted(c["rmse_median"] for c in mine.values())[len(mine) // 2]
                 turns = sorted(c["turns_median"] for c in mine.values())[len(mine) // 2]
-                rows.append(f"| {plant} | {sensor} | {controller} | {100 * success:.0f} % | {wins_success} / "
+                rows.append(f"| {plant} | {sensor} | {setting} | {controller} | {100 * success:.0f} % | {wins_success} / "
                             f"{len(scenarios)} | {wins_rmse} / {len(scenarios)} | {fmt(rmse)} | {fmt(turns)} |")
     return rows
 
 
-SUMMARY_HEADER = ("| plant | sensor | controller | mean success | best success in | lowest median RMSE in | "
-                  "median of the median RMSEs (mm) | median turns |\n|---|---|---|---|---|---|---|---|")
+SUMMARY_HEADER = ("| plant | sensor | setting | controller | mean success | best success in | lowest median RMSE in | "
+                  "median of the median RMSEs (mm) | median turns |\n|---|---|---|---|---|---|---|---|---|")
 
 
-def fl_verdicts(cells):
+def fl_verdicts(cells, setting="untuned"):
     """Lines that say, with numbers, where FL beats both others and where it loses to one of them."""
     groups = {}
-    for c in cells:
+    for c in (c for c in cells if _setting(c) == setting):
         groups.setdefault((c["scenario"], c["plant"], c["sensor"]), {})[c["controller"]] = c
     wins, losses = [], []
     for (scenario, plant, sensor), by in groups.items():
@@ -536,11 +668,18 @@ controller on both plants (`ReducedBicycle`, the paper's model; `Unicycle`, the 
 of the starts, curvatures and keys it ran and of the row-0 tips it started from: they are the same in every cell of
 a scenario.
 
-**Untuned columns only.** Every controller runs with its published or documented defaults: FL with the
+**Untuned rows.** Every controller runs with its published or documented defaults: FL with the
 scenario's gains, `SlidingMode(kappa_hat, omega_max)` and `DutyCycling(kappa_hat, omega_max)` with every other
-field at its default (look-ahead 5 mm and 20 mm, hold band 0.1 rad, cycle 2 s, ...). Tuned columns: {tuned}.
-So FL runs with gains picked by a sweep on the paper's scenarios (the vessel and the planning problems carry the
-helix's gains, 25 and 10), the other two at their documented defaults; none was tuned for these needles.
+field at its default (look-ahead 5 mm and 20 mm, hold band 0.1 rad, cycle 2 s, ...). So FL runs with gains picked
+by a sweep on the paper's scenarios (the vessel and the planning problems carry the helix's gains, 25 and 10), the
+other two at their documented defaults; none was tuned for these needles.
+
+**Tuned rows.** {tuned} The tuner is the same for the three laws: the derivative-free random search
+(`--estimator random_search` of `tuning/optimize_gains.py`) by default, because the pathwise gradient through the
+smooth surrogates of sliding mode and duty cycling points away from the hard law's objective (helix, 10 steps of 8
+needles: sliding mode's validation objective 1.49 untuned -> 3.39 after pathwise steps, 0.59 after random search;
+`--tune-estimator pathwise` runs it). The tuned parameters are in the JSON's `tuning` section;
+`--tuned JSON` reuses them without tuning again.
 
 The planning problems run on their known feasible detour (`PlanningProblem.detour`: the same entry, heading and
 target, 3 mm clear of every sphere), not on the tuner's straight start, which cuts or grazes the spheres by
@@ -571,13 +710,15 @@ shared the machine's cores (and, here, other jobs); `two_obstacles` reuses the o
 {summary_header}
 {summary}
 
-**Where FL wins** (its success share above both others'; the largest differences first):
+**Where FL wins, untuned** (its success share above both others'; the largest differences first):
 
 {wins}
 
-**Where FL loses** (another controller's success share above FL's):
+**Where FL loses, untuned** (another controller's success share above FL's):
 
 {losses}
+
+**After tuning** (tuned rows, where all three laws were tuned): FL wins {tuned_wins}; FL loses {tuned_losses}.
 
 {discussion}
 
@@ -590,7 +731,9 @@ shared the machine's cores (and, here, other jobs); `two_obstacles` reuses the o
 Median and 95th percentile over the needles of each needle's RMSE (mm) of the distance to the path; median target
 error (mm); worst clearance (min over needles, mm, obstacle scenarios only); share of needles within the margin;
 success share; median shaft rotation (turns); median share of periods at the rotation limit; wall time of the batch
-(s, after compile). Bold: the lowest median RMSE and the highest success of the three controllers in that row group.
+(s, after compile); for a tuned row, the paired 95 % bootstrap intervals (same needles) of the change in mean RMSE
+and in success share against the untuned row, "better"/"worse" where the interval excludes 0. Bold: the lowest median
+RMSE and the highest success of the three controllers in that row group (scenario, plant, sensor, setting).
 
 {table_header}
 {table}
@@ -636,8 +779,52 @@ def _median(values):
     return values[middle] if len(values) % 2 else 0.5 * (values[middle - 1] + values[middle])
 
 
+def tuned_headline(cells, tuning):
+    """What tuning changed, per controller and plant, judged by the paired intervals on the table's needles."""
+    if not tuning:
+        return ["- **Tuned columns**: not run (`--no-tune`)."]
+    settings = tuning["settings"]
+    out = [f"- **Tuned columns**: each controller's parameters (the path is the scenario's) tuned by "
+           f"`jneedle.tuning` ({settings['estimator']}, {settings['steps']} steps"
+           + (f" of {settings['population']} candidates" if settings["estimator"] == "random_search" else "")
+           + f" on {settings['batch']} fresh needles each, validation selection on {settings['val_batch']} fixed "
+           f"needles every {settings['validate_every']} steps, the untuned parameters the first candidate) on the "
+           f"plant of the column with the ideal sensor, on needles of their own (seed + {tuning['seed_offset']}); "
+           f"the table scores them on its own needles, behind both sensors"
+           + (f"; tuning took {tuning['wall_s']:.0f} s wall" if "wall_s" in tuning else "") + "."]
+    for plant in PLANTS:
+        for controller in CONTROLLERS:
+            records = tuning["records"].get(f"{controller}/{plant}", {})
+            if not records:
+                continue
+            tuned = [c for c in cells if _setting(c) == "tuned" and c["plant"] == plant
+                     and c["controller"] == controller]
+            skipped = sorted(name for name, record in records.items() if not record.get("gains"))
+            kept = sorted(name for name, record in records.items()
+                          if record.get("gains") and record.get("selected") == "untuned")
+            verdicts = {}
+            for c in tuned:
+                entry = (c.get("comparison") or {}).get("rmse")
+                word = entry["verdict"] if entry else "n/a"
+                verdicts[word] = verdicts.get(word, 0) + 1
+            pairs = [(u, t) for t in tuned for u in cells if _setting(u) == "untuned" and
+                     all(u[k] == t[k] for k in ("scenario", "plant", "sensor", "controller"))]
+            before = _mean([u["success"] for u, _ in pairs])
+            after = _mean([t["success"] for _, t in pairs])
+            line = (f"  - {controller} on {plant}: {len(records) - len(skipped)} of {len(records)} scenarios tuned"
+                    + (f" ({len(kept)} kept the untuned parameters on validation)" if kept else "")
+                    + (f"; not tuned, path beyond the needle's reach: {', '.join(skipped)}" if skipped else ""))
+            if pairs:
+                line += (f"; over their {len(pairs)} cells mean success {100 * before:.0f} % -> {100 * after:.0f} "
+                         f"%, paired RMSE verdicts: " + ", ".join(f"{v} {n}" for v, n in sorted(verdicts.items())))
+            out.append(line)
+    return out
+
+
 def headline(cells, reach):
-    """The page's key findings, each with its numbers, computed from the cells."""
+    """The page's key findings (untuned cells), each with its numbers, computed from the cells."""
+    cells = [c for c in cells if _setting(c) == "untuned"]
+
     def select(**where):
         return [c for c in cells if all(c[k] == v for k, v in where.items())]
 
@@ -739,9 +926,12 @@ def write_page(path, results, cells, scenario_order, figure_link):
         f"- JSON: `{results['json']}`",
     ])
     wins, losses = fl_verdicts(cells)
+    tuned_wins, tuned_losses = fl_verdicts(cells, "tuned")
     text = PAGE.format(
-        tuned=TUNED, run=run, needles=sizes["needles"], workers=results["timing"]["workers"],
-        summary_header=SUMMARY_HEADER, summary="\n".join(summary_rows(cells)),
+        tuned="\n".join(tuned_headline(cells, results.get("tuning"))), run=run, needles=sizes["needles"],
+        workers=results["timing"]["workers"], tuned_wins="; ".join(tuned_wins) or "nowhere",
+        tuned_losses="; ".join(tuned_losses) or "nowhere",
+        summary_header=SUMMARY_HEADER, summary="\n".join(summary_rows(cells) + summary_rows(cells, "tuned")),
         wins="\n".join(f"- {line}" for line in wins) or "- nowhere",
         losses="\n".join(f"- {line}" for line in losses) or "- nowhere",
         discussion=DISCUSSION, headline="\n".join(headline(cells, results.get("reach", {}))),
@@ -782,6 +972,11 @@ def parse_args(argv):
                         help="JSON output (default benchmarks/results/needlebench-<date>.json; quick: in --out)")
     parser.add_argument("--docs", default=None,
                         help="Markdown page to write (default docs/needlebench.md; quick: none); '' for none")
+    parser.add_argument("--no-tune", action="store_true", help="untuned columns only (no tuning stage)")
+    parser.add_argument("--tuned", default=None, metavar="JSON",
+                        help="tuned parameters from an earlier run's JSON (its 'tuning' section) instead of tuning")
+    parser.add_argument("--tune-estimator", choices=("random_search", "pathwise"), default="random_search",
+                        help="the tuner's estimator for every controller (docs/needlebench.md says why the default)")
     parser.add_argument("--from-json", default=None,
                         help="no simulation: the table, figures and page from this JSON (and --out's bands file)")
     args = parser.parse_args(argv)
@@ -803,6 +998,24 @@ def parse_args(argv):
     return args
 
 
+def load_tuned(path, expected):
+    """The ``tuning`` section of an earlier run's JSON, refused unless it was made for these settings."""
+    import json
+
+    with open(path, encoding="utf-8") as handle:
+        record = json.load(handle).get("tuning")
+    if not record:
+        raise SystemExit(f"needlebench: {path} has no tuned parameters (it was run with --no-tune)")
+    different = {k: (record.get(k), v) for k, v in expected.items()
+                 if k != "scenarios" and record.get(k) != v}
+    missing = [name for name in expected["scenarios"] if name not in record["scenarios"]]
+    if different or missing:
+        raise SystemExit(f"needlebench: the tuned parameters in {path} were made for other settings "
+                         f"({', '.join(f'{k}: {a!r} there, {b!r} here' for k, (a, b) in different.items())}"
+                         f"{'; scenarios missing: ' + ', '.join(missing) if missing else ''})")
+    return record
+
+
 def render(results, bands, args, docs_path):
     """Figures (from the bands), the printed tables and the page, from the results."""
     cells, scenario_order = results["cells"], results["scenarios"]
@@ -821,13 +1034,14 @@ def render(results, bands, args, docs_path):
         shutil.copyfile(figures[FIGURE_SCENARIO], committed)
         figure_link = os.path.relpath(os.path.abspath(committed), os.path.dirname(os.path.abspath(docs_path)))
     print("\n".join([TABLE_HEADER] + table_rows(cells, scenario_order)))
-    print("\n" + SUMMARY_HEADER + "\n" + "\n".join(summary_rows(cells)))
-    print("\n" + "\n".join(headline(cells, results.get("reach", {}))))
-    wins, losses = fl_verdicts(cells)
-    print("\nFL wins (success): " + ("; ".join(wins) or "nowhere"))
-    print("FL loses (success): " + ("; ".join(losses) or "nowhere"))
+    print("\n" + SUMMARY_HEADER + "\n" + "\n".join(summary_rows(cells) + summary_rows(cells, "tuned")))
+    print("\n" + "\n".join(headline(cells, results.get("reach", {})) + tuned_headline(cells, results.get("tuning"))))
+    for setting in SETTINGS:
+        wins, losses = fl_verdicts(cells, setting)
+        print(f"\nFL wins ({setting}, success): " + ("; ".join(wins) or "nowhere"))
+        print(f"FL loses ({setting}, success): " + ("; ".join(losses) or "nowhere"))
     timing = results["timing"]
-    print(f"\nuntuned columns only (tuned columns: {TUNED}); {results['sizes']['needles']} needles per cell; "
+    print(f"\n{results['columns']} rows; {results['sizes']['needles']} needles per cell; "
           f"{results['machine']}; jax {results['jax']}; {timing['total_s']:.0f} s in all (load average before: "
           f"{timing['load_before']}); JSON {results['json']}; figures in {args.out}")
     if docs_path:
@@ -868,19 +1082,47 @@ def main(argv=None) -> int:
 
     specs = load_scenarios(args.scenarios, args.planning_path)
     conditions = draw_conditions(specs, args.needles, args.seed)
-    tasks = [dict(cell=(c, p, s), scenarios=args.scenarios, planning_path=args.planning_path,
-                  conditions=conditions, save_every=args.save_every, max_steps=args.max_steps)
+    common = dict(scenarios=args.scenarios, planning_path=args.planning_path, save_every=args.save_every,
+                  max_steps=args.max_steps, seed=args.seed)
+    tuner = dict(QUICK_TUNER if args.quick else TUNER, estimator=args.tune_estimator)
+    if args.tuned:
+        tuning_record = load_tuned(args.tuned, dict(common, dtype="float64" if args.x64 else "float32"))
+    elif args.no_tune:
+        tuning_record = None
+    else:
+        tuning_record = dict(settings=tuner, seed_offset=TUNING_SEED_OFFSET, sensor="ideal", tune="gains",
+                             dtype="float64" if args.x64 else "float32", **common, records={})
+    # --quick tunes its first scenario only (a smoke test of the stage; each scenario kind compiles the tuner).
+    tune_tasks = [dict(common, cell=(c, p), tuner=tuner, tune_scenarios=args.scenarios[:1] if args.quick else None)
+                  for p in reversed(args.plants) for c in args.controllers]
+    tasks = [dict(common, cell=(c, p, s), conditions=conditions)
              for p in reversed(args.plants) for s in reversed(args.sensors) for c in args.controllers]
     print(f"needlebench: {len(tasks)} controller x plant x sensor runs over {len(args.scenarios)} scenarios, "
-          f"{args.needles} needles, {'float64' if args.x64 else 'float32'}, {args.workers} workers", flush=True)
+          f"{args.needles} needles, {'float64' if args.x64 else 'float32'}, {args.workers} workers; tuned columns: "
+          f"{'none' if tuning_record is None else 'from ' + args.tuned if args.tuned else 'tuning first'}",
+          flush=True)
+    pool = None
     if args.workers == 1:
         _worker_init(args.x64)
-        outputs = [run_task(task) for task in tasks]
+        mapper = map
     else:
         context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init,
-                                                    initargs=(args.x64,)) as pool:
-            outputs = list(pool.map(run_task, tasks))
+        pool = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init,
+                                                      initargs=(args.x64,))
+        mapper = pool.map
+    try:
+        tuning_started = time.perf_counter()
+        if tuning_record is not None and not args.tuned:
+            for output in mapper(tune_task, tune_tasks):
+                tuning_record["records"]["/".join(output["cell"])] = output["records"]
+            tuning_record["wall_s"] = round(time.perf_counter() - tuning_started, 1)
+        for task in tasks:
+            records = (tuning_record or {}).get("records", {}).get("/".join(task["cell"][:2]), {})
+            task["tuned"] = {name: record["gains"] for name, record in records.items() if record.get("gains")}
+        outputs = list(mapper(run_task, tasks))
+    finally:
+        if pool is not None:
+            pool.shutdown()
     cells = [cell for output in outputs for cell in output["cells"]]
     usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     cpu = sum(u.ru_utime + u.ru_stime for u in usage)
@@ -894,7 +1136,8 @@ def main(argv=None) -> int:
     results = dict(
         benchmark="needlebench", date=date, machine=machine, jax=jax.__version__,
         command="python benchmarks/needlebench.py" + "".join(" " + shlex.quote(a) for a in argv),
-        dtype="float64" if args.x64 else "float32", columns="untuned", tuned_columns=TUNED,
+        dtype="float64" if args.x64 else "float32",
+        columns="untuned" if tuning_record is None else "untuned and tuned", tuning=tuning_record,
         controllers=args.controllers, plants=args.plants, sensors=args.sensors, scenarios=args.scenarios,
         sizes=dict(needles=args.needles, save_every=args.save_every, num_steps=num_steps,
                    planning_path=args.planning_path, seed=args.seed),
@@ -913,8 +1156,9 @@ def main(argv=None) -> int:
         json=json_path,
         cells=cells,
     )
-    io.write_json_atomic(json_path, results)
     os.makedirs(args.out, exist_ok=True)
+    os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
+    io.write_json_atomic(json_path, results)
     rounded = lambda x: None if x is None or not math.isfinite(x) else float(f"{x:.5g}")  # noqa: E731
     io.write_json_atomic(bands_path, [dict(entry, bands={k: [rounded(x) for x in v] for k, v in entry["bands"].items()})
                                       for entry in bands], indent=None)

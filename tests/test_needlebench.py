@@ -39,14 +39,15 @@ NUMBERS = ("rmse_median", "rmse_p95", "target_error_median", "success", "reached
 def test_quick_run_has_every_cell_finite_numbers_and_the_same_needles_everywhere(tmp_path):
     out = tmp_path / "out"
     json_path = tmp_path / "needlebench.json"
-    run = subprocess.run([sys.executable, SCRIPT, "--quick", "--out", str(out), "--json", str(json_path)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=900)
+    # The untuned rows (the tuned ones: tests/test_needlebench_tuning.py).
+    run = subprocess.run([sys.executable, SCRIPT, "--quick", "--no-tune", "--out", str(out), "--json",
+                          str(json_path)], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert nb.TABLE_HEADER.splitlines()[0] in run.stdout
-    assert "pending the tuner's --controller option" in run.stdout
+    assert "untuned rows;" in run.stdout
     with open(json_path, encoding="utf-8") as handle:
         results = json.load(handle)
-    assert results["columns"] == "untuned" and "pending" in results["tuned_columns"]
+    assert results["columns"] == "untuned" and results["tuning"] is None
     assert results["sizes"]["needles"] == 8 and results["dtype"] == "float32"
     cells = results["cells"]
     expected = set(itertools.product(nb.CONTROLLERS, nb.PLANTS, nb.SENSORS, nb.QUICK_SCENARIOS))
@@ -125,7 +126,11 @@ def test_raising_the_vessels_bezier_keeps_the_curve():
 @pytest.mark.slow
 def test_the_default_scenarios_and_their_needles():
     specs = nb.load_scenarios(nb.DEFAULT_SCENARIOS)
-    assert list(specs) == list(nb.DEFAULT_SCENARIOS) and len(specs) == 13
+    assert list(specs) == list(nb.DEFAULT_SCENARIOS) and len(specs) == 17  # 8 + 4 planning problems
+    # The 6-DOF planning problems are within the needle's reach, the others are not.
+    reach = nb.path_reach(specs)
+    assert [name for name in specs if reach[name]["within_reach"]] == [
+        "straight_line", "helix", "planning-6dof-0", "planning-6dof-1", "planning-6dof-2", "planning-6dof-3"]
     assert specs["two_obstacles"]["group"] == "obstacle"
     assert all(spec["group"] == name for name, spec in specs.items() if name != "two_obstacles")
     assert all(spec["margin"] == 2.0 for spec in specs.values())

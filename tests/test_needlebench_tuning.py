@@ -1,0 +1,75 @@
+"""benchmarks/needlebench.py's tuned rows: the tuner on needles of its own, scored paired on the table's needles."""
+
+import importlib.util
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "benchmarks", "needlebench.py")
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("needlebench", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("needlebench", module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return sys.modules["needlebench"]
+
+
+nb = _module()
+
+
+@pytest.mark.slow
+def test_tuned_rows_are_scored_paired_on_the_tables_needles_and_reusable(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)
+    out, first = tmp_path / "out", tmp_path / "first.json"
+    flags = ["--quick", "--controllers", "duty", "--plants", "ReducedBicycle", "--sensors", "ideal", "--workers", "1",
+             "--out", str(out), "--docs", ""]
+    assert nb.main([*flags, "--json", str(first)]) == 0
+    results = json.loads(first.read_text())
+    tuning = results["tuning"]
+    assert results["columns"] == "untuned and tuned" and tuning["settings"] == nb.QUICK_TUNER
+    assert tuning["seed_offset"] == nb.TUNING_SEED_OFFSET and tuning["sensor"] == "ideal"
+    record = tuning["records"]["duty/ReducedBicycle"]["obstacle"]  # --quick tunes its first scenario
+    assert set(record["untuned"]) == {"gain", "lookahead", "heading_gain"} and record["gains"] is not None
+    assert record["validation_tuned"] <= record["validation_untuned"]  # selection never ends worse on validation
+    cells = {(c["scenario"], c["setting"]): c for c in results["cells"]}
+    assert sorted(cells) == [("obstacle", "tuned"), ("obstacle", "untuned"), ("two_obstacles", "untuned")]
+    untuned, tuned = cells["obstacle", "untuned"], cells["obstacle", "tuned"]
+    assert tuned["gains"] == record["gains"]
+    assert tuned["inputs_digest"] == untuned["inputs_digest"]  # the same needles: a paired comparison
+    assert tuned["observed_starts_digest"] == untuned["observed_starts_digest"]
+    for name in ("rmse", "success", "target_error"):
+        entry = tuned["comparison"][name]
+        assert entry["low"] <= entry["difference"] <= entry["high"] and entry["needles"] == 8
+        assert entry["verdict"] in ("improved", "worse", "no significant change")
+    printed = capsys.readouterr().out
+    assert "| obstacle | ReducedBicycle | ideal | duty | tuned |" in printed and "RMSE " in printed
+    assert "duty on ReducedBicycle: 1 of 1 scenarios tuned" in printed
+
+    # --tuned reuses the parameters without tuning and gives the same rows.
+    again = tmp_path / "again.json"
+    assert nb.main([*flags, "--json", str(again), "--tuned", str(first)]) == 0
+    assert "tuned duty" not in capsys.readouterr().out  # no tuning stage
+    reused = {(c["scenario"], c["setting"]): c for c in json.loads(again.read_text())["cells"]}
+    for key in ("rmse_median", "success", "target_error_median", "turns_median"):
+        assert reused["obstacle", "tuned"][key] == tuned[key]
+    # ... but not for other settings (other needles, other horizons).
+    with pytest.raises(SystemExit, match=r"made for other settings \(seed: 0 there, 3 here"):
+        nb.main([*flags, "--json", str(again), "--tuned", str(first), "--seed", "3"])
+    untuned_only = tmp_path / "untuned.json"
+    assert nb.main([*flags, "--json", str(untuned_only), "--no-tune"]) == 0
+    assert {c["setting"] for c in json.loads(untuned_only.read_text())["cells"]} == {"untuned"}
+    with pytest.raises(SystemExit, match="has no tuned parameters"):
+        nb.main([*flags, "--json", str(tmp_path / "x.json"), "--tuned", str(untuned_only)])
+
+
+def test_tuned_text_and_table_rows():
+    comparison = {"rmse": dict(difference=-0.0123, low=-0.015, high=-0.009, verdict="improved"),
+                  "success": dict(difference=0.03, low=0.0, high=0.06, verdict="no significant change")}
+    text = nb.paired_text({"comparison": comparison})
+    assert text == "RMSE -0.0123 [-0.015, -0.009] mm better, success +3 [+0, +6] % n.s."
+    assert nb.paired_text({}) == "-"
