@@ -1107,8 +1107,10 @@ def main(argv=None) -> int:
         mapper = map
     else:
         context = multiprocessing.get_context("spawn")
+        # A fresh process per task: a worker's compiled programs (dozens per task) are freed with it, so
+        # memory stays that of one task (a run that reused workers ran out of 24 GiB beside other jobs).
         pool = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init,
-                                                      initargs=(args.x64,))
+                                                      initargs=(args.x64,), max_tasks_per_child=1)
         mapper = pool.map
     try:
         tuning_started = time.perf_counter()
@@ -1116,6 +1118,11 @@ def main(argv=None) -> int:
             for output in mapper(tune_task, tune_tasks):
                 tuning_record["records"]["/".join(output["cell"])] = output["records"]
             tuning_record["wall_s"] = round(time.perf_counter() - tuning_started, 1)
+            # Saved before the table's runs, so that a run cut short keeps its tuning (--tuned FILE).
+            tuned_path = os.path.splitext(json_path)[0] + "-tuning.json"
+            os.makedirs(os.path.dirname(tuned_path) or ".", exist_ok=True)
+            io.write_json_atomic(tuned_path, {"tuning": tuning_record})
+            print(f"tuned parameters saved to {tuned_path} (--tuned {tuned_path} reuses them)", flush=True)
         for task in tasks:
             records = (tuning_record or {}).get("records", {}).get("/".join(task["cell"][:2]), {})
             task["tuned"] = {name: record["gains"] for name, record in records.items() if record.get("gains")}
