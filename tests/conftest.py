@@ -7,6 +7,11 @@ import tempfile
 # in subprocesses (they inherit the environment): a script that compiles what
 # an earlier test compiled loads it instead. Fresh per session, so CI starts cold.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="jneedle-jax-cache-"))
+# Every program, not only those that took >= 1 s (JAX's default): a script run
+# in a subprocess recompiles its hundreds of small programs (eager operations,
+# the closures jitted per call), and so do the two xdist workers. Measured on
+# test_io.py + test_cli_reliability.py: 104 s of CPU with the default, 58 s.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 
