@@ -105,9 +105,11 @@ def test_unicycle_and_reduced_plants_agree_without_rotation():
 @pytest.mark.slow
 def test_unicycle_closed_loop_tracks_the_paper_helix_and_its_gradient_is_finite():
     scenario = scenarios.helix()
-    trajectory = scenario.run(plant=plants.Unicycle(), save_every=50)
+    # Every row (save_every = 1): the very program test_duty_cycling and test_sliding_mode run for FL on the
+    # helix, which the session's compilation cache then holds (rows every 50 steps compile a program of their own).
+    trajectory = scenario.run(plant=plants.Unicycle())
     assert int(trajectory.status) == jneedle.Status.reached_end
-    assert float(jneedle.metrics.rmse(trajectory)) < 0.05  # measured 0.002 mm (the reduced plant: 0.044)
+    assert float(jneedle.metrics.rmse(trajectory)) < 0.05  # measured 0.0018 mm (the reduced plant: 0.044)
 
     def loss(k1):
         controller = jneedle.FLController(k1=k1, k2=2.0, kappa_hat=0.0022, saturation="smooth")
@@ -115,10 +117,12 @@ def test_unicycle_closed_loop_tracks_the_paper_helix_and_its_gradient_is_finite(
         t = jneedle.simulate(LINE, Q0, controller, kappa=0.002, num_steps=100, plant=plants.Unicycle())
         return jnp.mean(t.distance)
 
-    gradient = jax.grad(loss)(1.0)
+    # One compilation for the gradient and the differences' values.
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    gradient = value_and_grad(1.0)[1]
     assert np.isfinite(gradient)
     step = 1e-5
-    finite_difference = (loss(1.0 + step) - loss(1.0 - step)) / (2 * step)
+    finite_difference = (value_and_grad(1.0 + step)[0] - value_and_grad(1.0 - step)[0]) / (2 * step)
     np.testing.assert_allclose(gradient, finite_difference, rtol=1e-4)
 
 
@@ -145,17 +149,20 @@ def test_a_nan_tip_from_the_unicycle_is_a_nonfinite_status():
     assert se3 is not None
 
 
+def _lagged_imaged_filtered_run(noise, tau, factor, position_std):
+    """The lagged, layered unicycle behind imaging with the reduced-model filter: one program for any numbers."""
+    plant = plants.TorsionalLag(plant=plants.Unicycle(curvature_profile=plants.DepthLayers(
+        depths=(5.0,), factors=(1.0, factor))), time_constant=tau)
+    return jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=200, plant=plant,
+                            sensor=sensing.Imaging(period=5, latency=3, noise_std=noise),
+                            estimator=jneedle.ExtendedKalman(noise_std=0.1, position_std=position_std),
+                            key=jax.random.key(0))
+
+
 def test_new_numbers_in_the_parts_never_recompile():
     from jneedle import closed_loop
 
-    def run(noise, tau, factor, position_std):
-        plant = plants.TorsionalLag(plant=plants.Unicycle(curvature_profile=plants.DepthLayers(
-            depths=(5.0,), factors=(1.0, factor))), time_constant=tau)
-        return jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=200, plant=plant,
-                                sensor=sensing.Imaging(period=5, latency=3, noise_std=noise),
-                                estimator=jneedle.ExtendedKalman(noise_std=0.1, position_std=position_std),
-                                key=jax.random.key(0))
-
+    run = _lagged_imaged_filtered_run
     run(0.1, 0.1, 1.2, 1.0)
     before = closed_loop._rollout_jit._cache_size()
     second = run(0.3, 0.05, 0.8, 2.0)
@@ -185,16 +192,18 @@ def test_the_ekf_in_the_loop_corrects_a_wrong_initial_theta_that_the_integrated_
 def test_every_estimator_runs_with_either_sensor():
     """Both sides of the loop's static branch (the controller sees the true position, or not) for every
     estimator; a missing flag once crashed the perfect sensor with a filter."""
-    # (The integrated estimator with either sensor runs in the other tests.)
+    # (The integrated estimator with either sensor runs in the other tests.) Rows every period: rows every
+    # 20 would compile the loop's body three times (first row, the periods between rows, the last row).
     combinations = ((plants.ReducedBicycle(), sensing.PerfectSensor(), jneedle.ExtendedKalman(noise_std=0.01)),
-                    (plants.Unicycle(), sensing.PerfectSensor(), jneedle.UnicycleKalman(noise_std=0.01)),
-                    (plants.Unicycle(), sensing.Imaging(period=2, latency=1, noise_std=0.01),
-                     jneedle.ExtendedKalman(noise_std=0.01)))
-    for plant, sensor, estimator in combinations:
-        trajectory = jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=20, plant=plant, sensor=sensor,
-                                      estimator=estimator, save_every=20)
-        assert int(trajectory.status) == jneedle.Status.ok, (plant, sensor, estimator)
-        assert bool(jnp.all(jnp.isfinite(trajectory.state_estimate)))
+                    (plants.Unicycle(), sensing.PerfectSensor(), jneedle.UnicycleKalman(noise_std=0.01)))
+    runs = [jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=20, plant=plant, sensor=sensor,
+                             estimator=estimator) for plant, sensor, estimator in combinations]
+    # The imaged side with a filter on the 6-DOF needle: the (lagged, layered) unicycle, imaging and
+    # ExtendedKalman of test_new_numbers_in_the_parts_never_recompile (its program, compiled once).
+    runs.append(_lagged_imaged_filtered_run(0.01, 0.1, 1.2, 1.0))
+    for trajectory, parts in zip(runs, list(combinations) + ["lagged unicycle, imaging, ExtendedKalman"]):
+        assert int(trajectory.status) == jneedle.Status.ok, parts
+        assert bool(jnp.all(jnp.isfinite(trajectory.state_estimate))), parts
 
 
 def test_curvature_limit_finds_the_paper_arc_beyond_a_real_needle_and_passes_the_helix():
