@@ -214,8 +214,8 @@ def test_hold_command_keeps_omega_constant_between_frames():
     rows = active & (k < SHORT)  # the last row (k = num_steps) ends the run: its command, 0, is never applied
     np.testing.assert_array_equal(trajectory.omega[rows], trajectory.omega[block_start[rows]])
     # each held value is the FL command at the row that computed it (the law, re-evaluated here)
-    law = np.asarray(jax.vmap(lambda q, u: jneedle.fl_omega(PATH, q, u, controller, V).omega)(
-        trajectory.state_estimate, trajectory.u))
+    law = np.asarray(jax.jit(jax.vmap(lambda q, u: jneedle.fl_omega(PATH, q, u, controller, V).omega))(
+        trajectory.state_estimate, trajectory.u))  # jit: one program, not one per operation
     starts = np.unique(block_start[rows])
     np.testing.assert_allclose(trajectory.omega[starts], law[starts], rtol=1e-12, atol=1e-12)
     # holding matters: within blocks the law would often have commanded something else
