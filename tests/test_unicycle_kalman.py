@@ -169,16 +169,18 @@ def test_closed_loop_helix_on_the_unicycle_with_imaging():
     """FL, 20 Hz imaging, 100 ms latency, 0.1 mm noise, 8 perturbed starts.
 
     Measured with the same starts and keys (float64): RMSE median 0.260 mm (max 0.60) with this filter,
-    0.313 mm (max 0.46) with the default IntegratedCurvature, 6.18 mm (max 6.56) with ExtendedKalman. The
-    filter's estimate is within 0.02 mm and 0.003 rad (RMS) of the tip; the ~0.3 mm is FL's on the unicycle
-    under any imaging noise (on 4 of the starts, at 0.01 mm noise, the default estimator gives 0.37 mm and this
-    filter 0.38 mm; at no noise 0.017 and 0.006 mm): the controller, not the estimate, sets it.
+    0.313 mm (max 0.46) with the default IntegratedCurvature, 6.18 mm (max 6.56) with ExtendedKalman (rows
+    every 50 periods; this filter's with every period's row: 0.260 mm, max 0.60). The filter's estimate is
+    within 0.02 mm and 0.003 rad (RMS) of the tip (every row: 0.019 mm, 0.0030 rad); the ~0.3 mm is FL's on
+    the unicycle under any imaging noise (on 4 of the starts, at 0.01 mm noise, the default estimator gives
+    0.37 mm and this filter 0.38 mm; at no noise 0.017 and 0.006 mm): the controller, not the estimate, sets it.
     """
     scenario = jneedle.scenarios.helix()
     q0 = jneedle.scenarios.perturbed_starts(scenario, jax.random.key(2), 8)
+    # Every period's row: rows every 50 compile the loop's body three times (first row, between rows, last).
     trajectory = scenario.run(q0=q0, plant=jneedle.plants.Unicycle(),
                               sensor=jneedle.sensing.Imaging(period=5, latency=10, noise_std=0.1),
-                              estimator=UnicycleKalman(noise_std=0.1), key=jax.random.key(0), save_every=50)
+                              estimator=UnicycleKalman(noise_std=0.1), key=jax.random.key(0))
     rmse = np.asarray(jax.vmap(jneedle.metrics.rmse)(trajectory))
     active = np.asarray(trajectory.active)
     error = np.asarray(trajectory.state_estimate - trajectory.state)
