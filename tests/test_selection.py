@@ -76,7 +76,7 @@ def test_a_run_that_only_gets_worse_returns_the_untuned_setup():
     assert len(later) == 3 and min(later) > start["objective"]  # every step is worse (or infeasible: inf)
     selected = tuning.selected_setup(problem, state)
     assert state.best_step <= 0 and state.best_objective <= start["objective"]
-    assert selected.k1 == pytest.approx(float(scenario.k1)) and selected.k2 == pytest.approx(float(scenario.k2))
+    assert selected.gains == pytest.approx({"k1": float(scenario.k1), "k2": float(scenario.k2)})
     if state.best_step == -1:
         assert selected.path is scenario.path
         before, _ = tuning.evaluate(problem, tuning.untuned_setup(problem), jax.random.key(2), 8)
