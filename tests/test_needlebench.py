@@ -39,9 +39,13 @@ NUMBERS = ("rmse_median", "rmse_p95", "target_error_median", "success", "reached
 def test_quick_run_has_every_cell_finite_numbers_and_the_same_needles_everywhere(tmp_path):
     out = tmp_path / "out"
     json_path = tmp_path / "needlebench.json"
-    # The untuned rows (the tuned ones: tests/test_needlebench_tuning.py).
+    # The untuned rows (the tuned ones: tests/test_needlebench_tuning.py). The run is its 12 rollouts' compiles
+    # (the batches take 2 s): XLA's backend at optimization level 0 compiles them in 27 % less CPU time (125 s ->
+    # 92 s for the test, measured); what the test checks (every cell, finite numbers, the same needles) is not
+    # the compiler's optimizations.
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip())
     run = subprocess.run([sys.executable, SCRIPT, "--quick", "--no-tune", "--out", str(out), "--json",
-                          str(json_path)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+                          str(json_path)], cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert nb.TABLE_HEADER.splitlines()[0] in run.stdout
     assert "untuned rows;" in run.stdout
