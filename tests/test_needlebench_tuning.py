@@ -1,25 +1,10 @@
 """benchmarks/needlebench.py's tuned rows: the tuner on needles of its own, scored paired on the table's needles."""
 
-import importlib.util
 import json
-import os
-import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "benchmarks", "needlebench.py")
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("needlebench", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("needlebench", module)  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return sys.modules["needlebench"]
-
-
-nb = _module()
+from test_needlebench import ROOT, nb  # the benchmark script, loaded once as a module
 
 
 @pytest.mark.slow
