@@ -23,8 +23,8 @@ The library never enables float64 by itself: call
 
 from jneedle import (checkpoints, closed_loop, control, duty_cycling, ekf, frenet, io, metrics, model, numerics,
                      objectives, obstacles, paths, plants, rotations, scenario_file, scenarios, se3, sensing,
-                     sliding_mode, state_estimation, tunable, tuning)
-from jneedle.closed_loop import Status, Trajectory, shard_batch, simulate, simulate_batch
+                     sliding_mode, state_estimation, tunable, tuning, xla_flags)
+from jneedle.closed_loop import OUTPUTS, Status, Trajectory, shard_batch, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.duty_cycling import DutyCycling
 from jneedle.ekf import ExtendedKalman, UnicycleKalman
@@ -40,6 +40,7 @@ from jneedle.scenarios import Scenario, ScenarioError, curvature_limit, paper_sc
 from jneedle.sensing import Frame, Imaging, PerfectSensor
 from jneedle.sliding_mode import SlidingMode
 from jneedle.state_estimation import IntegratedCurvature
+from jneedle.xla_flags import use_fast_cpu_loops
 
 __version__ = "0.1.0"
 
@@ -74,6 +75,7 @@ __all__ = [
     "IntegratedCurvature",
     "Line",
     "LossWeights",
+    "OUTPUTS",
     "Path",
     "PathErrors",
     "PathFrame",
@@ -133,4 +135,6 @@ __all__ = [
     "tunable",
     "tuning",
     "turning_limit",
+    "use_fast_cpu_loops",
+    "xla_flags",
 ]

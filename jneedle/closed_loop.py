@@ -57,7 +57,7 @@ from jneedle.plants import ReducedBicycle
 from jneedle.sensing import PerfectSensor
 from jneedle.state_estimation import IntegratedCurvature
 
-__all__ = ["AUTO_CHUNK_SIZE", "START_BEHIND_TOLERANCE", "Status", "Trajectory", "shard_batch", "simulate",
+__all__ = ["AUTO_CHUNK_SIZE", "OUTPUTS", "START_BEHIND_TOLERANCE", "Status", "Trajectory", "shard_batch", "simulate",
            "simulate_batch"]
 
 
@@ -82,15 +82,24 @@ class Status(enum.IntEnum):
         return self.name.replace("_", " ")
 
 
+#: The per-row fields of a :class:`Trajectory`, in order; ``simulate(outputs=...)`` picks among them.
+OUTPUTS = ("time", "state", "state_estimate", "omega", "omega_raw", "u", "s", "dn", "db", "distance", "z2", "z3",
+           "u1", "u2", "a11", "a12", "alignment", "active")
+
+
 @pytree_dataclass
 class Trajectory:
-    """A closed-loop rollout; every array has ``num_steps + 1`` rows (row k: time k dt).
+    """A closed-loop rollout; every row field has ``num_steps + 1`` rows (row k: time k dt).
 
     With ``save_every = se > 1`` the rows are those of steps ``0, se, 2 se, ...``
     up to the first multiple of ``se`` at or beyond ``num_steps`` (``N`` below
-    stands for the number of rows less one).
+    stands for the number of rows less one). A row field that the rollout was
+    not asked for (``simulate(outputs=...)``) is None; ``status`` and
+    ``last_state`` are always there.
 
     Attributes:
+        status: ``()`` int, a :class:`Status` code.
+        last_state: ``(5,)`` the true state where the trajectory stopped (or after the last step).
         time: ``(N + 1,)`` time (s).
         state: ``(N + 1, 5)`` true state (x, y, z mm; phi, theta rad).
         state_estimate: ``(N + 1, 5)`` what the controller used (imaged position, theta_hat).
@@ -110,33 +119,44 @@ class Trajectory:
         alignment: ``(N + 1,)`` ``e.t``, cosine between the (estimated) tip direction and
             the path tangent; the law is singular where it reaches 0.
         active: ``(N + 1,)`` bool, True for rows reached before the trajectory stopped.
-        status: ``()`` int, a :class:`Status` code.
     """
 
-    time: jax.Array
-    state: jax.Array
-    state_estimate: jax.Array
-    omega: jax.Array
-    omega_raw: jax.Array
-    u: jax.Array
-    s: jax.Array
-    dn: jax.Array
-    db: jax.Array
-    distance: jax.Array
-    z2: jax.Array
-    z3: jax.Array
-    u1: jax.Array
-    u2: jax.Array
-    a11: jax.Array
-    a12: jax.Array
-    alignment: jax.Array
-    active: jax.Array
     status: jax.Array
+    last_state: jax.Array | None = None
+    time: jax.Array | None = None
+    state: jax.Array | None = None
+    state_estimate: jax.Array | None = None
+    omega: jax.Array | None = None
+    omega_raw: jax.Array | None = None
+    u: jax.Array | None = None
+    s: jax.Array | None = None
+    dn: jax.Array | None = None
+    db: jax.Array | None = None
+    distance: jax.Array | None = None
+    z2: jax.Array | None = None
+    z3: jax.Array | None = None
+    u1: jax.Array | None = None
+    u2: jax.Array | None = None
+    a11: jax.Array | None = None
+    a12: jax.Array | None = None
+    alignment: jax.Array | None = None
+    active: jax.Array | None = None
+
+    def require(self, *fields: str, owner: str) -> "Trajectory":
+        """Returns ``self``; raises if a field that ``owner`` reads was not saved (``simulate(outputs=...)``)."""
+        missing = [name for name in fields if getattr(self, name) is None]
+        if missing:
+            raise ValueError(f"{owner}: needs the trajectory's {', '.join(repr(name) for name in missing)} rows, "
+                             f"which this rollout did not save; simulate with `outputs` including them "
+                             f"(or outputs=None, every field).")
+        return self
 
     @property
     def final_state(self) -> jax.Array:
         """``(..., 5)`` the state where the trajectory stopped (or the last one)."""
-        return self.state[..., -1, :]
+        if self.last_state is not None:
+            return self.last_state
+        return self.require("state", owner="Trajectory.final_state").state[..., -1, :]
 
     @property
     def succeeded(self) -> jax.Array:
@@ -145,8 +165,10 @@ class Trajectory:
 
 
 def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key, plant, sensor,
-             estimator, num_steps, checkpoint, truncate=0, save_every=1):
+             estimator, num_steps, checkpoint, truncate=0, save_every=1, outputs=OUTPUTS):
     dtype = q0.dtype
+    # The row fields the loop keeps (the arc length is computed from u after it).
+    saved = set(outputs) | ({"u"} if "s" in outputs else set())
     kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
     _, u_max = path.domain
     noisy = position_noise is not None
@@ -245,7 +267,8 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             alignment=chained.alignment,
             active=~done,
         )
-        return carry, row
+        # Only the asked-for fields leave the step: XLA drops the rest's arithmetic.
+        return carry, {name: value for name, value in row.items() if name in saved}
 
     if checkpoint:
         body = jax.checkpoint(body)
@@ -280,10 +303,12 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         carry, last = body(carry, None if noise is None else noise[-1])
         status = carry[status_index]
         rows = jax.tree.map(lambda rows, last: jnp.concatenate([rows, last[None]]), rows, last)
-    # Arc lengths after the loop, vectorized: a Bezier's needs a quadrature,
-    # and nothing inside the loop depends on it.
-    rows["s"] = jax.vmap(path.arc_length)(rows["u"])
-    return Trajectory(status=status, **rows)
+    if "s" in outputs:
+        # Arc lengths after the loop, vectorized: a Bezier's needs a quadrature,
+        # and nothing inside the loop depends on it.
+        rows["s"] = jax.vmap(path.arc_length)(rows["u"])
+    rows = {name: value for name, value in rows.items() if name in outputs}
+    return Trajectory(status=status, last_state=plant.tip(carry[0]), **rows)
 
 
 def _step_index_dtype():
@@ -291,18 +316,20 @@ def _step_index_dtype():
     return jnp.int64 if jax.config.jax_enable_x64 else jnp.int32
 
 
-_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate", "save_every"))
+_rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "truncate", "save_every", "outputs"))
 
 
 @functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate", "save_every",
-                                             "chunk_size"))
+                                             "chunk_size", "outputs"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key, plant,
-                   sensor, estimator, *, in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None):
+                   sensor, estimator, *, in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None,
+                   outputs=OUTPUTS):
     batched, merge = _split_batched((q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key,
                                      plant, sensor, estimator), in_axes)
 
     def single(batched_leaves):
-        return _rollout(path, *merge(batched_leaves), num_steps=num_steps, checkpoint=checkpoint, truncate=truncate, save_every=save_every)
+        return _rollout(path, *merge(batched_leaves), num_steps=num_steps, checkpoint=checkpoint, truncate=truncate,
+                        save_every=save_every, outputs=outputs)
 
     if chunk_size is None:
         return jax.vmap(single)(batched)
@@ -518,6 +545,27 @@ def _check_save_every(save_every, owner) -> int:
     return int(save_every)
 
 
+def _check_outputs(outputs, owner) -> tuple[str, ...]:
+    """``outputs`` as a tuple in :data:`OUTPUTS` order (None: all of them)."""
+    if outputs is None:
+        return OUTPUTS
+    if isinstance(outputs, str) or not all(isinstance(name, str) for name in _as_sequence(outputs)):
+        raise ValueError(f"{owner}: `outputs` must be a sequence of field names such as ('state', 'distance'), "
+                         f"or None for all; got {outputs!r}.")
+    unknown = [name for name in outputs if name not in OUTPUTS]
+    if unknown:
+        raise ValueError(f"{owner}: `outputs` has unknown field(s) {', '.join(map(repr, unknown))}; "
+                         f"allowed: {', '.join(OUTPUTS)} (status and last_state are always returned).")
+    return tuple(name for name in OUTPUTS if name in outputs)
+
+
+def _as_sequence(x):
+    try:
+        return list(x)
+    except TypeError:
+        return [None]
+
+
 def _prepare(q0, owner, batched):
     q0 = jnp.asarray(q0)
     expected = "(B, 5)" if batched else "(5,)"
@@ -546,6 +594,7 @@ def simulate(
     checkpoint: bool = False,
     truncate_gradient: int = 0,
     save_every: int = 1,
+    outputs: Any = None,
     plant: Any = None,
     sensor: Any = None,
     estimator: Any = None,
@@ -582,6 +631,13 @@ def simulate(
             horizons and large batches need far less memory; ``save_every =
             num_steps`` keeps the start and the end only. The dynamics are
             unchanged: the same states at the saved steps.
+        outputs: the row fields to compute and keep (static), a sequence of
+            names from :data:`OUTPUTS`, e.g. ``("state", "distance", "active")``;
+            the others are None in the result and cost nothing. Default None:
+            every field. ``status`` and ``last_state`` are always returned, so
+            ``outputs=()`` with ``save_every=num_steps`` is the cheapest run
+            (the outcome and the final state). The states are the same whatever
+            is asked for.
         plant: the needle (:mod:`jneedle.plants`); default
             :class:`~jneedle.plants.ReducedBicycle` (the paper's model). Its
             leaves are scalars (per needle: ``(B,)`` in :func:`simulate_batch`).
@@ -631,7 +687,8 @@ def simulate(
                         plant, sensor, estimator,
                         num_steps=num_steps, checkpoint=bool(checkpoint),
                         truncate=_check_truncate(truncate_gradient, "simulate"),
-                        save_every=_check_save_every(save_every, "simulate"))
+                        save_every=_check_save_every(save_every, "simulate"),
+                        outputs=_check_outputs(outputs, "simulate"))
 
 
 def simulate_batch(
@@ -649,6 +706,7 @@ def simulate_batch(
     checkpoint: bool = False,
     truncate_gradient: int = 0,
     save_every: int = 1,
+    outputs: Any = None,
     plant: Any = None,
     sensor: Any = None,
     estimator: Any = None,
@@ -745,7 +803,8 @@ def simulate_batch(
     trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
                                   checkpoint=bool(checkpoint),
                                   truncate=_check_truncate(truncate_gradient, "simulate_batch"),
-                                  save_every=_check_save_every(save_every, "simulate_batch"), chunk_size=chunk_size)
+                                  save_every=_check_save_every(save_every, "simulate_batch"), chunk_size=chunk_size,
+                                  outputs=_check_outputs(outputs, "simulate_batch"))
     if sharded:
         trajectories = jax.tree.map(lambda x: x[:batch], trajectories)
     return trajectories

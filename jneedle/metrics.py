@@ -28,8 +28,11 @@ from jneedle._pytree import pytree_dataclass
 from jneedle.paths import Path
 from jneedle.closed_loop import Trajectory
 
-__all__ = ["TrackingMetrics", "clearance", "depth_parameter", "lateral_errors", "rmse", "saturated_fraction",
+__all__ = ["METRIC_OUTPUTS", "TrackingMetrics", "clearance", "depth_parameter", "lateral_errors", "rmse", "saturated_fraction",
            "target_error", "tracking_metrics"]
+
+#: The row fields :func:`tracking_metrics` reads (``simulate(outputs=METRIC_OUTPUTS)``).
+METRIC_OUTPUTS = ("state", "omega", "distance", "active")
 
 # Bisection halvings of the domain for depth_parameter: 2^-60 of any domain
 # is below float64 resolution.
@@ -84,7 +87,7 @@ def depth_parameter(path: Path, x: ArrayLike) -> jax.Array:
 
 def lateral_errors(path: Path, trajectory: Trajectory) -> tuple[jax.Array, jax.Array]:
     """``(e_y, e_z)``, each ``(N + 1,)`` (mm): tip minus path at the same depth."""
-    positions = trajectory.state[:, :3]
+    positions = trajectory.require("state", owner="lateral_errors").state[:, :3]
     reference = jax.vmap(lambda p: path.point(depth_parameter(path, p[0])))(positions)
     return positions[:, 1] - reference[:, 1], positions[:, 2] - reference[:, 2]
 
@@ -96,6 +99,7 @@ def _active_mean(values, active):
 
 def rmse(trajectory: Trajectory) -> jax.Array:
     """Root mean square over the active rows of the closest-point distance (mm)."""
+    trajectory.require("distance", "active", owner="rmse")
     return jnp.sqrt(_active_mean(trajectory.distance**2, trajectory.active))
 
 
@@ -112,7 +116,7 @@ def clearance(trajectory: Trajectory, obstacles: Sequence[Any]) -> jax.Array:
     """
     for obstacle in obstacles:
         obstacle.check()
-    positions = trajectory.state[:, :3]
+    positions = trajectory.require("state", "active", owner="clearance").state[:, :3]
     result = jnp.asarray(jnp.inf, positions.dtype)
     for obstacle in obstacles:
         distances = jax.vmap(obstacle.signed_distance)(positions)
@@ -122,6 +126,7 @@ def clearance(trajectory: Trajectory, obstacles: Sequence[Any]) -> jax.Array:
 
 def saturated_fraction(trajectory: Trajectory, omega_max: ArrayLike, relative_tolerance: float = 1e-6) -> jax.Array:
     """Fraction of active rows with ``|omega| >= omega_max (1 - relative_tolerance)``."""
+    trajectory.require("omega", "active", owner="saturated_fraction")
     saturated = jnp.abs(trajectory.omega) >= jnp.asarray(omega_max) * (1 - relative_tolerance)
     return _active_mean(saturated.astype(trajectory.omega.dtype), trajectory.active)
 
@@ -153,7 +158,7 @@ def tracking_metrics(
 
 @jax.jit
 def _tracking_metrics(path, trajectory, *, target, obstacles, omega_max) -> TrackingMetrics:
-    if trajectory.state.ndim != 2:
+    if trajectory.require(*METRIC_OUTPUTS, owner="tracking_metrics").state.ndim != 2:
         raise ValueError("tracking_metrics: pass one trajectory; use jax.vmap for a batch.")
     e_y, e_z = lateral_errors(path, trajectory)
     active = trajectory.active

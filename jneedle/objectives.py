@@ -55,6 +55,7 @@ from jneedle.numerics import safe_atan2, safe_norm
 from jneedle.paths import Path
 
 __all__ = [
+    "LOSS_OUTPUTS",
     "LossWeights",
     "clearance_penalty",
     "curvature_penalty",
@@ -70,6 +71,10 @@ __all__ = [
     "weighted_terms",
     "WEIGHTED_TERMS",
 ]
+
+
+#: The row fields :func:`loss_terms` reads (``simulate(outputs=LOSS_OUTPUTS)``).
+LOSS_OUTPUTS = ("state", "omega", "omega_raw", "distance", "alignment", "active")
 
 
 @pytree_dataclass
@@ -113,14 +118,16 @@ class LossWeights:
     reach_margin: Any = 0.1
 
 
-def _weights(trajectory: Trajectory) -> jax.Array:
-    return trajectory.active.astype(trajectory.distance.dtype)
+def _weights(trajectory: Trajectory, field: str, owner: str) -> tuple[jax.Array, jax.Array]:
+    """The active rows' weights and the row field ``field`` that ``owner`` averages over them."""
+    values = getattr(trajectory.require(field, "active", owner=owner), field)
+    return trajectory.active.astype(values.dtype), values
 
 
 def tracking_loss(trajectory: Trajectory) -> jax.Array:
     """Mean over the active rows of the squared closest-point distance (mm^2)."""
-    weights = _weights(trajectory)
-    return jnp.sum(weights * trajectory.distance**2) / jnp.maximum(jnp.sum(weights), 1)
+    weights, distance = _weights(trajectory, "distance", "tracking_loss")
+    return jnp.sum(weights * distance**2) / jnp.maximum(jnp.sum(weights), 1)
 
 
 def target_loss(trajectory: Trajectory, target: ArrayLike) -> jax.Array:
@@ -137,7 +144,7 @@ def soft_clearance(trajectory: Trajectory, obstacles: Sequence[Any], bias: Array
     clearance whose error does not grow with the number of rows. ``inf``-free:
     without obstacles it returns a large positive number (1e6 mm).
     """
-    positions = trajectory.state[:, :3]
+    positions = trajectory.require("state", "active", owner="soft_clearance").state[:, :3]
     if not obstacles:
         return jnp.asarray(1e6, positions.dtype)
     distances = jnp.stack([jax.vmap(obstacle.signed_distance)(positions) for obstacle in obstacles])
@@ -155,19 +162,20 @@ def clearance_penalty(clearance: ArrayLike, margin: ArrayLike, softness: ArrayLi
 
 def effort(trajectory: Trajectory, omega_max: ArrayLike) -> jax.Array:
     """Mean over the active rows of ``(omega / omega_max)^2`` (dimensionless, in [0, 1])."""
-    weights = _weights(trajectory)
-    return jnp.sum(weights * (trajectory.omega / omega_max) ** 2) / jnp.maximum(jnp.sum(weights), 1)
+    weights, omega = _weights(trajectory, "omega", "effort")
+    return jnp.sum(weights * (omega / omega_max) ** 2) / jnp.maximum(jnp.sum(weights), 1)
 
 
 def saturation_time(trajectory: Trajectory, omega_max: ArrayLike, sharpness: float = 0.05) -> jax.Array:
     """Smooth fraction of the active rows at saturation: mean of ``sigmoid((|omega_raw| / omega_max - 1) / h)``."""
-    weights = _weights(trajectory)
-    excess = jnp.abs(trajectory.omega_raw) / omega_max - 1
+    weights, omega_raw = _weights(trajectory, "omega_raw", "saturation_time")
+    excess = jnp.abs(omega_raw) / omega_max - 1
     return jnp.sum(weights * jax.nn.sigmoid(excess / sharpness)) / jnp.maximum(jnp.sum(weights), 1)
 
 
 def soft_alignment(trajectory: Trajectory, softness: ArrayLike = 0.02) -> jax.Array:
     """Smooth minimum over the active rows of ``C = e.t`` (``-T logsumexp(-C / T)``)."""
+    trajectory.require("alignment", "active", owner="soft_alignment")
     alignment = jnp.where(trajectory.active, trajectory.alignment, 1e3)
     return -softness * jax.nn.logsumexp(-alignment / softness)
 
@@ -240,7 +248,7 @@ def loss_terms(
     """
     clearance = soft_clearance(trajectory, obstacles, weights.clearance_bias)
     alignment = soft_alignment(trajectory, weights.alignment_softness)
-    reach = (jnp.zeros((), trajectory.distance.dtype) if start is None or kappa_min is None
+    reach = (jnp.zeros((), trajectory.final_state.dtype) if start is None or kappa_min is None
              else reach_penalty(path, start, kappa_min, weights.reach_margin))
     return {
         "tracking": tracking_loss(trajectory),

@@ -72,7 +72,7 @@ from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.checkpoints import TuningState
 from jneedle.closed_loop import Trajectory, _check_start, simulate, simulate_batch
 from jneedle.estimators import Pathwise
-from jneedle.objectives import LossWeights, loss_terms, weighted_terms
+from jneedle.objectives import LOSS_OUTPUTS, LossWeights, loss_terms, weighted_terms
 from jneedle.paths import Bezier, Path
 from jneedle.plants import ReducedBicycle
 from jneedle.scenarios import Scenario, ScenarioError, curvature_limit, turning_limit
@@ -548,10 +548,14 @@ def deployed_controller(problem: TuningProblem, params: dict[str, Any]) -> Any:
     return controller_from_params(problem, params, surrogate=False)
 
 
-def _run_kwargs(problem: TuningProblem) -> dict[str, Any]:
+#: The row fields the tuner's loss and metrics read; the rollouts keep only these.
+_TUNER_OUTPUTS = tuple(sorted(set(LOSS_OUTPUTS) | set(_metrics.METRIC_OUTPUTS)))
+
+
+def _run_kwargs(problem: TuningProblem, outputs: tuple[str, ...] | None = _TUNER_OUTPUTS) -> dict[str, Any]:
     scenario = problem.scenario
     return dict(num_steps=scenario.num_steps, v=scenario.v, dt=scenario.dt, target_depth=scenario.target_depth,
-                theta0_hat=scenario.q0[4], plant=problem.plant)
+                theta0_hat=scenario.q0[4], plant=problem.plant, outputs=outputs)
 
 
 def _needle_value(problem: TuningProblem, path: Path, trajectory: Trajectory, surrogate: bool):
@@ -718,7 +722,7 @@ def _objective_batch(problem: TuningProblem, path: Path, controller: Any, condit
     scenario = problem.scenario
     trajectories = simulate_batch(path, conditions["q0"], controller, kappa=conditions["kappa"],
                                   position_noise=conditions["noise"], devices=problem.devices,
-                                  **_run_kwargs(problem))
+                                  **_run_kwargs(problem, outputs=None if keep_every else _TUNER_OUTPUTS))
     values, aux = jax.vmap(lambda t: _needle_value(problem, path, t, surrogate=False))(trajectories)
     result = {"values": values, "aux": aux}
     if with_metrics:

@@ -1,0 +1,102 @@
+"""Outputs on demand (issue 16): ``simulate(outputs=...)`` keeps the asked-for rows, the same numbers."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jneedle
+from jneedle import metrics, objectives, sensing
+
+HELIX = jneedle.scenarios.helix().path
+Q0 = jneedle.scenarios.helix().q0 + jnp.array([0.0, 0.3, -0.2, 0.1, 0.0])
+FL = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022)
+STEPS = 800
+
+
+def _run(**options):
+    return jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=STEPS, **options)
+
+
+@pytest.fixture(scope="module")
+def full():
+    return _run()
+
+
+@pytest.mark.parametrize("save_every", [1, 7])
+def test_asked_fields_equal_the_full_run_to_the_bit_and_the_others_are_none(full, save_every):
+    asked = ("state", "distance", "s", "active")
+    part = _run(outputs=asked, save_every=save_every)
+    reference = full if save_every == 1 else _run(save_every=save_every)
+    for name in jneedle.OUTPUTS:
+        if name in asked:
+            np.testing.assert_array_equal(getattr(part, name), getattr(reference, name), err_msg=name)
+        else:
+            assert getattr(part, name) is None, name
+    assert int(part.status) == int(reference.status)
+    np.testing.assert_array_equal(part.last_state, reference.state[-1])
+
+
+def test_no_rows_keeps_the_outcome_and_the_final_state(full):
+    bare = _run(outputs=(), save_every=STEPS)
+    assert all(getattr(bare, name) is None for name in jneedle.OUTPUTS)
+    np.testing.assert_array_equal(bare.final_state, full.final_state)
+    np.testing.assert_array_equal(bare.final_state, full.state[-1])
+    assert int(bare.status) == int(full.status)
+    np.testing.assert_array_equal(metrics.target_error(bare, [10.0, 0, 0]), metrics.target_error(full, [10.0, 0, 0]))
+
+
+def test_order_and_repeats_do_not_matter():
+    a = _run(outputs=["distance", "state", "distance"])
+    b = _run(outputs=("state", "distance"))
+    np.testing.assert_array_equal(a.distance, b.distance)
+
+
+def test_metrics_and_loss_outputs_give_the_full_figures(full):
+    obstacle = jneedle.Sphere(center=jnp.array([5.0, 3.0, 0.0]), radius=1.0)
+    lean = _run(outputs=metrics.METRIC_OUTPUTS)
+    expected = metrics.tracking_metrics(HELIX, full, obstacles=[obstacle])
+    got = metrics.tracking_metrics(HELIX, lean, obstacles=[obstacle])
+    for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(a, b)
+    weights = objectives.LossWeights()
+    lean = _run(outputs=objectives.LOSS_OUTPUTS)
+    kwargs = dict(target=[10.0, 0.0, 0.0], obstacles=[obstacle], omega_max=10.0, weights=weights)
+    for name, value in objectives.loss_terms(HELIX, full, **kwargs).items():
+        np.testing.assert_array_equal(objectives.loss_terms(HELIX, lean, **kwargs)[name], value, err_msg=name)
+
+
+def test_batch_and_noisy_sensor_outputs_match_the_full_batch():
+    q0 = jnp.stack([Q0, Q0.at[1].set(-0.4), Q0.at[2].set(0.5)])
+    options = dict(kappa=jnp.array([0.002, 0.0021, 0.0019]), num_steps=300,
+                   sensor=sensing.Imaging(noise_std=0.1), key=jax.random.key(3))
+    full = jneedle.simulate_batch(HELIX, q0, FL, **options)
+    lean = jneedle.simulate_batch(HELIX, q0, FL, outputs=("omega",), save_every=10, **options)
+    np.testing.assert_array_equal(lean.omega, full.omega[:, ::10])
+    np.testing.assert_array_equal(lean.final_state, full.final_state)
+    assert lean.state is None and lean.active is None
+
+
+def test_a_metric_names_the_rows_it_lacks():
+    bare = _run(outputs=("state",))
+    with pytest.raises(ValueError, match=r"rmse: needs the trajectory's 'distance', 'active' rows"):
+        metrics.rmse(bare)
+    with pytest.raises(ValueError, match=r"'omega_raw'"):
+        objectives.saturation_time(bare, 10.0)
+    with pytest.raises(ValueError, match="tracking_metrics"):
+        metrics.tracking_metrics(HELIX, bare)
+
+
+@pytest.mark.parametrize("outputs, message", [
+    (("state", "speed"), r"unknown field\(s\) 'speed'; allowed: time, state"),
+    ("state", r"`outputs` must be a sequence of field names"),
+    ((1, 2), r"`outputs` must be a sequence of field names"),
+    (5, r"`outputs` must be a sequence of field names"),
+])
+def test_bad_outputs_are_refused_before_tracing(outputs, message):
+    with pytest.raises(ValueError, match=message):
+        _run(outputs=outputs)
+    with pytest.raises(ValueError, match="simulate_batch: .*" + message):
+        jneedle.simulate_batch(HELIX, Q0[None], FL, kappa=0.002, num_steps=10, outputs=outputs)
