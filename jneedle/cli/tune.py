@@ -145,6 +145,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--free-end", action="store_true", help="let the path's last point move")
     parser.add_argument("--seed", type=int, default=0, help="training, validation and test needles")
     parser.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
+    parser.add_argument("--fast-cpu-loops", action="store_true",
+                        help="XLA's one-kernel CPU loop (jneedle.use_fast_cpu_loops): faster small batches, "
+                             "rounding differs in the last bits")
     parser.add_argument("--out", help=f"output folder; default {DEFAULT_OUT}-<scenario name>, numbered -2, -3, "
                         "... when it exists (an explicit --out that exists is refused unless --resume)")
     parser.add_argument("--resume", action="store_true",
@@ -438,6 +441,11 @@ def main(argv=None) -> int:
 
 
 def _run(args, interrupts: Interrupts) -> int:
+    if args.fast_cpu_loops:
+        from jneedle import xla_flags
+
+        # Before the first computation (a main called from a running session: too late, said in the log).
+        args.fast_cpu_loops = xla_flags.use_fast_cpu_loops(strict=False)
     import jax
 
     jax.config.update("jax_enable_x64", bool(args.x64))
@@ -502,7 +510,8 @@ def _run(args, interrupts: Interrupts) -> int:
           f"(init {args.init}), estimator "
           f"{args.estimator}, {args.steps} steps x {per_step_rollouts} rollouts x {scenario.num_steps} control "
           f"periods, validation {args.val_batch} needles every {args.validate_every} steps, test "
-          f"{args.test_batch} needles, {'float64' if args.x64 else 'float32'}, out {out}", flush=True)
+          f"{args.test_batch} needles, {'float64' if args.x64 else 'float32'}, out {out}"
+          + (f", fast CPU loops: {args.fast_cpu_loops}" if args.fast_cpu_loops else ""), flush=True)
 
     def save(state):
         if state is last_saved[0]:  # already on disk (a finished run resumed only to redo its evaluation)
