@@ -1,0 +1,271 @@
+"""The closed loop at the speed of its arithmetic (issue 16): kernels per step, outputs on demand, XLA's loop option.
+
+For the paper's helix (float32, closed-form a11/a12, 14,000 steps) it measures, in
+a fresh process per XLA configuration (the option is read when the backend starts):
+
+* the compiled program: operations per step of the time loop (top-level HLO
+  instructions in the innermost ``while`` body: each is one dispatched kernel
+  on CPU unless the loop is compiled whole), fusions, transcendentals written
+  per step (counted inside the fused computations too);
+* one trajectory (N = 1): all rows (the default), the rows the metrics read
+  (``outputs=METRIC_OUTPUTS``), and the outcome and final state only
+  (``outputs=(), save_every=num_steps``); medians of ``--repeats`` interleaved rounds;
+* a batch (N = ``--batch``, ``--batch-steps`` steps): trajectory-steps/s, final state only;
+* a lean-step floor written here: a ``lax.scan`` over one ``(N, 5)`` carry
+  with 12 transcendentals per step and no loop logic, same N and steps; every
+  contender is printed as a ratio to it.
+
+Configurations: XLA's defaults, and ``jneedle.xla_flags.use_fast_cpu_loops()``
+(``xla_cpu_small_while_loop_byte_threshold``). Also checks that both give the
+final states (float32, printed: the one-kernel loop rounds differently, and
+the paper's gains are chaotic, so they agree only at first).
+
+Run: ``python benchmarks/kernels.py [--repeats 5] [--batch 1024] [--json FILE]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+_TRIVIAL = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+_TRANSCENDENTAL = ("sine", "cosine", "exponential", "exponential-minus-one", "log", "log-plus-one", "atan2", "sqrt",
+                   "rsqrt", "power", "tan", "tanh", "logistic", "cbrt")
+
+
+def _computations(text: str) -> dict[str, list[str]]:
+    """``{name: instruction lines}`` of an HLO module's text."""
+    blocks, name = {}, None
+    text = re.sub(r"/\*.*?\*/", "", text)  # /*index=5*/ inside tuple types
+    for line in text.splitlines():
+        header = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if header:
+            name = header.group(1)
+            blocks[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name is not None and "=" in line:
+            blocks[name].append(line.strip())
+    return blocks
+
+
+def _opcode(line: str) -> str:
+    match = re.search(r"=\s*(?:\([^=]*\)|[\w\[\]{},:]+)\s+([\w\-]+)\(", line)
+    return match.group(1) if match else "?"
+
+
+def _called(line: str) -> list[str]:
+    return re.findall(r"(?:calls|body|condition|to_apply|true_computation|false_computation|branch_computations)="
+                      r"\{?%?([\w.\-]+(?:, %?[\w.\-]+)*)\}?", line)
+
+
+def loop_profile(text: str) -> dict:
+    """Per-step counts of the innermost ``while`` body of a compiled HLO module."""
+    blocks = _computations(text)
+    bodies = []
+    for lines in blocks.values():
+        for line in lines:
+            if _opcode(line) == "while":
+                body = re.search(r"body=%?([\w.\-]+)", line).group(1)
+                bodies.append(body)
+    # The innermost body: one that contains no while of its own (the per-step one).
+    inner = [b for b in bodies if not any(_opcode(line) == "while" for line in blocks.get(b, []))]
+    body = max(inner or bodies, key=lambda b: len(blocks.get(b, [])))
+
+    def transcendentals(name, seen):
+        count = 0
+        for line in blocks.get(name, []):
+            op = _opcode(line)
+            count += op in _TRANSCENDENTAL
+            for group in _called(line):
+                for callee in group.replace("%", "").split(", "):
+                    if callee not in seen and op != "while":
+                        seen.add(callee)
+                        count += transcendentals(callee, seen)
+        return count
+
+    ops = [_opcode(line) for line in blocks[body]]
+    kernels = [op for op in ops if op not in _TRIVIAL]
+    return {"while_loops": len(bodies), "ops_per_step": len(kernels),
+            "fusions_per_step": sum(op == "fusion" for op in kernels),
+            "concatenates_per_step": sum(op == "concatenate" for op in kernels),
+            "transcendentals_per_step": transcendentals(body, set())}
+
+
+def _lean_floor(jax, jnp, n, steps, dtype):
+    """A scan step with 12 transcendentals on one ``(n, 5)`` carry: what a step cannot beat."""
+
+    def step(q, _):
+        c3, s3, c4, s4 = jnp.cos(q[:, 3]), jnp.sin(q[:, 3]), jnp.cos(q[:, 4]), jnp.sin(q[:, 4])
+        w = 0.01 * jnp.tanh(q[:, 1] - jnp.sin(q[:, 2])) + 0.001 * jnp.exp(-q[:, 0] * 1e-3)
+        r = jnp.sqrt(1.0 + q[:, 1] ** 2) * jnp.cos(q[:, 2] * 1e-3) + jnp.log1p(jnp.abs(q[:, 0])) * 1e-6
+        dq = jnp.stack([c4, s4 * c3, s4 * s3, w, 0.002 * r + jnp.arctan2(q[:, 1], 1.0 + q[:, 0]) * 1e-6], axis=1)
+        return q + 0.01 * dq, None
+
+    run = jax.jit(lambda q: jax.lax.scan(step, q, None, length=steps)[0])
+    return run, jnp.tile(jnp.asarray([0.0, 0.1, 0.0, 0.0, 0.1], dtype), (n, 1))
+
+
+def _time(call, repeats):
+    """(first call s, median of ``repeats`` later calls s)."""
+    start = time.perf_counter()
+    call()
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return first, statistics.median(times) if times else first
+
+
+def child(args) -> dict:
+    import jax
+
+    fast = args.config == "fast"
+    if fast:
+        from jneedle import xla_flags
+
+        outcome = xla_flags.use_fast_cpu_loops()
+    else:
+        outcome = "default"
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jneedle
+    from jneedle import closed_loop, metrics, scenarios
+
+    scenario = scenarios.helix()
+    dtype = jnp.float32
+    steps = args.steps
+    controller = jneedle.FLController(k1=float(scenario.k1), k2=float(scenario.k2),
+                                      kappa_hat=float(scenario.kappa_hat), omega_max=float(scenario.omega_max),
+                                      lie_derivatives="closed_form")
+    options = dict(kappa=float(scenario.kappa), v=float(scenario.v), dt=float(scenario.dt),
+                   target_depth=float(scenario.target_depth))
+    q0 = jnp.asarray(scenario.q0, dtype)
+    variants = {"all rows": dict(), "metric rows": dict(outputs=metrics.METRIC_OUTPUTS),
+                "final only": dict(outputs=(), save_every=steps)}
+    result = {"config": args.config, "use_fast_cpu_loops": outcome, "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+              "steps": steps, "single": {}, "profile": {}}
+
+    # Compiled-program counts (the same HLO with or without the option: it changes code generation).
+    f32 = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    from jneedle import plants, sensing, state_estimation
+
+    lowered_args = [jax.tree.map(f32, scenario.path), q0, jax.tree.map(f32, controller), f32(scenario.kappa),
+                    f32(scenario.v), f32(scenario.dt), f32(scenario.target_depth), q0[4], None, None,
+                    plants.ReducedBicycle(), sensing.PerfectSensor(), state_estimation.IntegratedCurvature()]
+    for name, variant in variants.items():
+        outputs = closed_loop._check_outputs(variant.get("outputs"), "kernels")
+        text = closed_loop._rollout_jit.lower(*lowered_args, num_steps=steps, checkpoint=False,
+                                              save_every=variant.get("save_every", 1), outputs=outputs
+                                              ).compile().as_text()
+        result["profile"][name] = loop_profile(text)
+
+    run_single = {name: (lambda variant=variant: jax.block_until_ready(
+        jneedle.simulate(scenario.path, q0, controller, num_steps=steps, **options, **variant)))
+        for name, variant in variants.items()}
+    floor_single, floor_q0 = _lean_floor(jax, jnp, 1, steps, dtype)
+    run_single["lean-step floor"] = lambda: jax.block_until_ready(floor_single(floor_q0))
+    compile_s = {name: _time(call, 0)[0] for name, call in run_single.items()}
+    rounds = {name: [] for name in run_single}
+    for _ in range(args.repeats):  # interleaved, so that machine noise hits every contender alike
+        for name, call in run_single.items():
+            rounds[name].append(_time(call, 1)[1])
+    for name in run_single:
+        result["single"][name] = {"first_call_s": compile_s[name], "run_s": statistics.median(rounds[name]),
+                                  "runs_s": rounds[name]}
+    final = run_single["final only"]()
+    result["final_state"] = np.asarray(final.final_state, float).tolist()
+
+    n, batch_steps = args.batch, args.batch_steps
+    rng = np.random.default_rng(0)
+    starts = np.tile(np.asarray(scenario.q0, float), (n, 1))
+    starts[:, 1:3] += rng.uniform(-0.1, 0.1, (n, 2))
+    starts = jnp.asarray(starts, dtype)
+    run_batch = lambda: jax.block_until_ready(jneedle.simulate_batch(  # noqa: E731
+        scenario.path, starts, controller, num_steps=batch_steps, outputs=(), save_every=batch_steps, **options))
+    floor_batch, floor_starts = _lean_floor(jax, jnp, n, batch_steps, dtype)
+    batch_calls = {"final only": run_batch, "lean-step floor": lambda: jax.block_until_ready(floor_batch(floor_starts))}
+    for call in batch_calls.values():
+        call()
+    batch_rounds = {name: [] for name in batch_calls}
+    for _ in range(args.repeats):
+        for name, call in batch_calls.items():
+            batch_rounds[name].append(_time(call, 1)[1])
+    result["batch"] = {name: {"N": n, "steps": batch_steps, "run_s": statistics.median(times),
+                              "trajectory_steps_per_s": n * batch_steps / statistics.median(times)}
+                       for name, times in batch_rounds.items()}
+    return result
+
+
+def _print(results: list[dict]) -> None:
+    print(f"\n{'config':8s} {'N = 1 contender':16s} {'ops/step':>8s} {'fusions':>7s} {'transc.':>7s} "
+          f"{'first s':>8s} {'run ms':>8s} {'x floor':>8s}")
+    for result in results:
+        floor = result["single"]["lean-step floor"]["run_s"]
+        for name, timing in result["single"].items():
+            profile = result["profile"].get(name, {})
+            print(f"{result['config']:8s} {name:16s} {profile.get('ops_per_step', ''):>8} "
+                  f"{profile.get('fusions_per_step', ''):>7} {profile.get('transcendentals_per_step', ''):>7} "
+                  f"{timing['first_call_s']:8.2f} {1e3 * timing['run_s']:8.1f} {timing['run_s'] / floor:8.1f}")
+    print(f"\n{'config':8s} {'batch contender':16s} {'N':>6s} {'steps':>6s} {'traj-steps/s':>13s} {'of floor':>8s}")
+    for result in results:
+        floor = result["batch"]["lean-step floor"]["trajectory_steps_per_s"]
+        for name, timing in result["batch"].items():
+            print(f"{result['config']:8s} {name:16s} {timing['N']:6d} {timing['steps']:6d} "
+                  f"{timing['trajectory_steps_per_s']:13.3e} {timing['trajectory_steps_per_s'] / floor:8.2f}")
+    if len(results) == 2:
+        default, fast = results
+        for name in ("all rows", "metric rows", "final only"):
+            print(f"fast/default, N = 1, {name}: x{default['single'][name]['run_s'] / fast['single'][name]['run_s']:.1f}")
+        ratio = (fast["batch"]["final only"]["trajectory_steps_per_s"]
+                 / default["batch"]["final only"]["trajectory_steps_per_s"])
+        print(f"fast/default, batch: x{ratio:.2f}")
+        import numpy as np
+
+        gap = float(np.max(np.abs(np.asarray(default["final_state"]) - np.asarray(fast["final_state"]))))
+        print(f"final state, fast vs default (float32): max |difference| = {gap:.3g}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=14_000)
+    parser.add_argument("--batch", type=int, default=1024)
+    parser.add_argument("--batch-steps", type=int, default=2_000)
+    parser.add_argument("--configs", default="default,fast")
+    parser.add_argument("--config", help=argparse.SUPPRESS)
+    parser.add_argument("--json")
+    args = parser.parse_args(argv)
+    if args.config:
+        print(json.dumps(child(args)))
+        return 0
+    from rollout import _machine
+
+    results = []
+    for config in args.configs.split(","):
+        environment = dict(os.environ)
+        command = [sys.executable, os.path.abspath(__file__), "--config", config, "--repeats", str(args.repeats),
+                   "--steps", str(args.steps), "--batch", str(args.batch), "--batch-steps", str(args.batch_steps)]
+        output = subprocess.run(command, env=environment, check=True, capture_output=True, text=True).stdout
+        results.append(json.loads(output.strip().splitlines()[-1]))
+        print(f"{config}: done ({results[-1]['use_fast_cpu_loops']})", flush=True)
+    _print(results)
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump({"machine": _machine(), "results": results}, handle, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
