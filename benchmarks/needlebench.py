@@ -77,8 +77,10 @@ CONTROLLERS = ("fl", "smc", "duty")
 PLANTS = ("ReducedBicycle", "Unicycle")
 SENSORS = ("ideal", "imaging")
 PAPER = ("straight_line", "obstacle", "helix")
-DEFAULT_SCENARIOS = (PAPER + ("two_obstacles", "vessel") + tuple(f"planning-{seed}" for seed in range(8))
-                     + tuple(f"planning-6dof-{seed}" for seed in range(4)))
+#: The issue's 13: the paper's three, the second obstacle, the vessel, 8 generated problems.
+DEFAULT_SCENARIOS = PAPER + ("two_obstacles", "vessel") + tuple(f"planning-{seed}" for seed in range(8))
+#: ``--scenarios all``: also 4 generated problems within a real (6-DOF) needle's reach, 200 mm deep.
+ALL_SCENARIOS = DEFAULT_SCENARIOS + tuple(f"planning-6dof-{seed}" for seed in range(4))
 QUICK_SCENARIOS = ("obstacle", "two_obstacles")
 VESSEL_FILE = os.path.join("examples", "scenarios", "vessel.json")
 TARGET_RADIUS = 0.5  # mm, jneedle.evaluation's default
@@ -198,7 +200,7 @@ def load_scenarios(names, planning_path="detour"):
                 note = "on the tuner's straight start"
             uncertainty, weights = tuning.Uncertainty(), default_weights
         else:
-            raise SystemExit(f"needlebench: unknown scenario {name!r} (known: {', '.join(DEFAULT_SCENARIOS)})")
+            raise SystemExit(f"needlebench: unknown scenario {name!r} (known: {', '.join(ALL_SCENARIOS)})")
         scenario.check()
         uncertainty.check(scenario)
         out[name] = dict(scenario=scenario, uncertainty=uncertainty, weights=weights, margin=float(weights.margin),
@@ -237,7 +239,7 @@ def draw_conditions(specs, needles, seed):
 
 def scenario_place(name, index):
     """A scenario's stream of random numbers: its place in the default list (a subset draws the same needles)."""
-    return DEFAULT_SCENARIOS.index(name) if name in DEFAULT_SCENARIOS else 100 + index
+    return ALL_SCENARIOS.index(name) if name in ALL_SCENARIOS else 100 + index
 
 
 def digest(*arrays) -> str:
@@ -674,19 +676,24 @@ field at its default (look-ahead 5 mm and 20 mm, hold band 0.1 rad, cycle 2 s, .
 by a sweep on the paper's scenarios (the vessel and the planning problems carry the helix's gains, 25 and 10), the
 other two at their documented defaults; none was tuned for these needles.
 
-**Tuned rows.** {tuned} The tuner is the same for the three laws: the derivative-free random search
+**Tuned rows.** The tuner is the same for the three laws: the derivative-free random search
 (`--estimator random_search` of `tuning/optimize_gains.py`) by default, because the pathwise gradient through the
 smooth surrogates of sliding mode and duty cycling points away from the hard law's objective (helix, 10 steps of 8
 needles: sliding mode's validation objective 1.49 untuned -> 3.39 after pathwise steps, 0.59 after random search;
-`--tune-estimator pathwise` runs it). The tuned parameters are in the JSON's `tuning` section;
-`--tuned JSON` reuses them without tuning again.
+`--tune-estimator pathwise` runs it). Tuning is the benchmark's training stage: its record
+(`benchmarks/results/needlebench-DATE-tuning.json`) is kept, and a run scores the newest one made for its settings
+and tuner budget on the table's own needles (`--tuned JSON` names one; `--retune` tunes again: 26 min on 2 shared
+cores when the stored record was made).
+
+{tuned}
 
 The planning problems run on their known feasible detour (`PlanningProblem.detour`: the same entry, heading and
 target, 3 mm clear of every sphere), not on the tuner's straight start, which cuts or grazes the spheres by
 construction (`--planning-path straight` runs that instead). Rerun:
 
 ```bash
-python benchmarks/needlebench.py          # the default size below: this page, the JSON, out/needlebench/*.png
+python benchmarks/needlebench.py          # the default size: the 13 scenarios of the issue, 256 needles, about 12 min
+python benchmarks/needlebench.py --scenarios all  # and the 4 planning-6dof problems: this page, about 20 min
 python benchmarks/needlebench.py --quick  # smoke test (tests/test_needlebench.py): 2 scenarios, 8 needles, 300 periods
 python benchmarks/needlebench.py --from-json benchmarks/results/needlebench-DATE.json  # the page again, no runs
 ```
@@ -700,7 +707,7 @@ The rotation (turns, `sum |omega| dt / 2 pi`) and the time at saturation (share 
 the totals). Success is `jneedle.evaluation`'s: reached the target depth within 0.5 mm of the target, no collision,
 and the margin (2 mm) kept; "margin violated" is the share of needles that came within the margin of an obstacle.
 Wall times are per batch of {needles} needles after compile, measured in one of {workers} worker processes that
-shared the machine's cores (and, here, other jobs); `two_obstacles` reuses the obstacle scenario's trajectories
+shared the machine's cores; `two_obstacles` reuses the obstacle scenario's trajectories
 (same path, start and needles) and is evaluated on its own obstacles, so its wall time is that run's.
 
 ## Summary
@@ -749,21 +756,31 @@ docs/plants.md): on it duty cycling's spins only precess the tip, and it drifts 
 laws that only choose a bending direction do better, but only where the path is within the needle's reach: the
 obstacle arc, the vessel and the planning detours were built for the reduced model's reach
 (`jneedle.scenarios.turning_limit`) and bend 4 to 15 times more than a real needle can, so on the 6-DOF needle every
-controller misses them by millimetres; they measure the scenarios, not the controllers. Imaging at 20 Hz with 100 ms
-latency and 0.1 mm noise hurts `smc` most, whose tip direction is the chord between successive images (the noise
-swamps a chord of 0.05 mm), and FL least on the reduced model; on the 6-DOF helix it is the one cell where FL beats
-both (36 % success against none), because duty cycling's dead-reckoned frame and sliding mode's imaged heading
-both lose the tip direction there. `two_obstacles` is the tuner's demo: the untuned arc passes ~1 mm from the second
-sphere, so every controller violates its 2 mm margin on the reduced model (FL by the least, worst clearance 0.91 mm
-ideal; duty cycling and, under imaging, sliding mode hit it), and no controller succeeds there; the tuned FL of
-the README does (100 %).
+controller misses them by millimetres; they measure the scenarios, not the controllers. Within reach, with the
+ideal sensor, FL loses every 6-DOF cell (16 to 56 % success against 100 % for the best other law, 2026-12-16 run).
+Imaging at 20 Hz with 100 ms latency and 0.1 mm noise hurts `smc` most, whose tip direction is the chord between
+successive images (the noise swamps a chord of 0.05 mm), and FL least: on the reduced model, and on the 6-DOF helix
+and planning problems, where untuned FL succeeds on 37 % and 81-83 % of the needles against 0 % and 9-37 % for
+duty cycling, whose dead-reckoned frame drifts (on the 6-DOF straight line duty cycling still wins, 100 % against
+19 %). `two_obstacles` is the tuner's demo: the untuned arc passes ~1 mm from the second sphere, so every controller
+violates its 2 mm margin on the reduced model (worst clearance with the ideal sensor: sliding mode 1.05 mm, FL
+0.91 mm; duty cycling, and under imaging sliding mode, hit it), and no controller succeeds there with the scenario's
+path; the tuned FL of the README, which also moves the path, does (100 %).
 
-**Run time.** The default size (256 needles per cell, every cell) took the wall time above on this 2-core machine
-while other jobs shared it; its CPU time, divided over the 2 cores, is what an idle 2-core machine needs (about
-8.5 min on 2026-12-16). Compiles are more than half of it: 48 rollouts (4 path kinds x 12 controller, plant and
-sensor choices; the vessel and the 8 planning problems share one, as do `obstacle` and `two_obstacles`), 6 to
-25 s each under load (750 s in all). `--quick` (12 rollouts of 8 needles for 300 periods) took 45 s wall, 80 s
-CPU, at a load average of 2.6 on 2026-12-16."""
+**Tuning** (gains only, on the scenario's path) changes little for FL on the reduced model (mean success 93 % ->
+93 %; paired RMSE 16 cells better, 13 worse, 5 unchanged): the scenarios' gains were already picked for these
+paths. It helps the other two most (all 34 reduced-model cells better in RMSE for each; duty cycling's success
+27 % -> 49 %). On the 6-DOF needle tuned FL rises from 54 % to 71 % mean success but tuned duty cycling rises from
+66 % to 90 %, and takes FL's imaging lead on the 6-DOF planning problems (87-99 % against FL's 80-86 %); FL keeps the
+6-DOF helix (36 % against 0 %).
+
+**Run time.** The run line above gives this page's wall and CPU time; the default size (the 13 scenarios, 256
+needles, the stored tuning) takes about 12 min on 2 idle cores, the page's `--scenarios all` about 20 min (the four
+planning-6dof problems are 22,930 periods of the 6-DOF needle each), tuning again (`--retune`) took 26 min more
+when the stored record was made (2 cores shared with other jobs, 59 % of it compiling).
+About a third of the CPU time is compiling (the vessel and the 8 planning problems share one program per cell, as do
+`obstacle` and `two_obstacles`). `--quick` (12 rollouts of 8 needles for 300 periods, one tuning step) takes about
+a minute; tests/test_needlebench.py runs it."""
 
 
 def _mean(values):
@@ -794,7 +811,9 @@ def tuned_headline(cells, tuning):
            + (f"; tuning took {tuning['wall_s']:.0f} s wall" if "wall_s" in tuning else "") + "."]
     for plant in PLANTS:
         for controller in CONTROLLERS:
-            records = tuning["records"].get(f"{controller}/{plant}", {})
+            # The scenarios of this table (a stored tuning may cover more).
+            records = {name: record for name, record in tuning["records"].get(f"{controller}/{plant}", {}).items()
+                       if any(c["scenario"] == name for c in cells)}
             if not records:
                 continue
             tuned = [c for c in cells if _setting(c) == "tuned" and c["plant"] == plant
@@ -920,7 +939,8 @@ def write_page(path, results, cells, scenario_order, figure_link):
         f"- run time: {timing['total_s']:.0f} s wall in all, {timing['cpu_s']:.0f} s of CPU ({timing['workers']} "
         f"worker processes; compile {timing['compile_s']:.0f} s and batches {timing['batches_s']:.0f} s, wall, "
         f"summed over the workers); load average (1, 5, 15 min) {timing['load_before']} before the run and "
-        f"{timing['load_after']} after it: other jobs shared the 2 cores",
+        f"{timing['load_after']} after it"
+        + ("" if timing.get("fast_cpu_loops") is None else f"; XLA's one-kernel CPU loop: {timing['fast_cpu_loops']}"),
         "- scenarios: " + "; ".join(f"{name}" + (f" ({note})" if note else "")
                                     for name, note in results["notes"].items()),
         f"- JSON: `{results['json']}`",
@@ -954,7 +974,8 @@ def parse_args(argv):
     parser.add_argument("--quick", action="store_true",
                         help=f"smoke test: scenarios {','.join(QUICK_SCENARIOS)}, 8 needles, 300 periods")
     parser.add_argument("--needles", type=int, default=None, help="needles per scenario (default 256; quick 8)")
-    parser.add_argument("--scenarios", default=None, help="comma-separated (default: all 13)")
+    parser.add_argument("--scenarios", default=None,
+                        help="comma-separated, or 'all' (the 13 defaults and 4 planning-6dof problems)")
     parser.add_argument("--controllers", default=",".join(CONTROLLERS))
     parser.add_argument("--plants", default=",".join(PLANTS))
     parser.add_argument("--sensors", default=",".join(SENSORS))
@@ -967,6 +988,9 @@ def parse_args(argv):
                         help="worker processes (default: min(2, cores)); 1 runs in this process")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    parser.add_argument("--fast-cpu-loops", action=argparse.BooleanOptionalAction, default=True,
+                        help="XLA's one-kernel CPU loop (jneedle.use_fast_cpu_loops; default on: 1.4x on batches, "
+                             "the rounding differs in the last bits)")
     parser.add_argument("--out", default=os.path.join("out", "needlebench"), help="folder of the PNG figures")
     parser.add_argument("--json", default=None,
                         help="JSON output (default benchmarks/results/needlebench-<date>.json; quick: in --out)")
@@ -974,7 +998,10 @@ def parse_args(argv):
                         help="Markdown page to write (default docs/needlebench.md; quick: none); '' for none")
     parser.add_argument("--no-tune", action="store_true", help="untuned columns only (no tuning stage)")
     parser.add_argument("--tuned", default=None, metavar="JSON",
-                        help="tuned parameters from an earlier run's JSON (its 'tuning' section) instead of tuning")
+                        help="tuned parameters from an earlier run's JSON (its 'tuning' section) instead of tuning; "
+                             "default: the newest benchmarks/results/needlebench-*-tuning.json made for these "
+                             "settings, else tune first")
+    parser.add_argument("--retune", action="store_true", help="tune first even when a stored tuning matches")
     parser.add_argument("--tune-estimator", choices=("random_search", "pathwise"), default="random_search",
                         help="the tuner's estimator for every controller (docs/needlebench.md says why the default)")
     parser.add_argument("--from-json", default=None,
@@ -983,6 +1010,8 @@ def parse_args(argv):
     args.needles = args.needles or (8 if args.quick else 256)
     args.max_steps = args.max_steps if args.max_steps is not None else (300 if args.quick else 0)
     args.save_every = args.save_every or (1 if args.quick else 10)
+    if args.scenarios == "all":
+        args.scenarios = ",".join(ALL_SCENARIOS)
     args.scenarios = [n for n in (args.scenarios or ",".join(QUICK_SCENARIOS if args.quick else DEFAULT_SCENARIOS))
                       .split(",") if n]
     for name, allowed in (("controllers", CONTROLLERS), ("plants", PLANTS), ("sensors", SENSORS)):
@@ -1014,6 +1043,26 @@ def load_tuned(path, expected):
                          f"({', '.join(f'{k}: {a!r} there, {b!r} here' for k, (a, b) in different.items())}"
                          f"{'; scenarios missing: ' + ', '.join(missing) if missing else ''})")
     return record
+
+
+def stored_tuning(expected, tuner):
+    """The newest committed tuning record made for these settings and this tuner budget, or None.
+
+    Tuning is the benchmark's training stage (about 20 min on 2 cores); its
+    record is kept in ``benchmarks/results`` so that a default run scores it on
+    the table's own needles without redoing it (``--retune`` redoes it).
+    """
+    import glob
+    import json
+
+    for path in sorted(glob.glob(os.path.join(ROOT, "benchmarks", "results", "needlebench-*-tuning.json")),
+                       reverse=True):
+        with open(path, encoding="utf-8") as handle:
+            record = json.load(handle).get("tuning") or {}
+        same = all(record.get(k) == v for k, v in expected.items() if k != "scenarios")
+        if same and record.get("settings") == tuner and set(expected["scenarios"]) <= set(record.get("scenarios", ())):
+            return os.path.relpath(path)
+    return None
 
 
 def render(results, bands, args, docs_path):
@@ -1074,6 +1123,13 @@ def main(argv=None) -> int:
 
     import jax
 
+    fast_cpu_loops = None
+    if args.fast_cpu_loops:
+        from jneedle import xla_flags
+
+        # Before the first computation; the spawned workers inherit XLA_FLAGS. Called in a running
+        # session (a test), it is "too late" and changes nothing; the JSON says which.
+        fast_cpu_loops = xla_flags.use_fast_cpu_loops(strict=False)
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     import numpy as np
@@ -1085,6 +1141,8 @@ def main(argv=None) -> int:
     common = dict(scenarios=args.scenarios, planning_path=args.planning_path, save_every=args.save_every,
                   max_steps=args.max_steps, seed=args.seed)
     tuner = dict(QUICK_TUNER if args.quick else TUNER, estimator=args.tune_estimator)
+    if not (args.tuned or args.no_tune or args.retune or args.quick):
+        args.tuned = stored_tuning(dict(common, dtype="float64" if args.x64 else "float32"), tuner)
     if args.tuned:
         tuning_record = load_tuned(args.tuned, dict(common, dtype="float64" if args.x64 else "float32"))
     elif args.no_tune:
@@ -1109,8 +1167,10 @@ def main(argv=None) -> int:
         context = multiprocessing.get_context("spawn")
         # A fresh process per task: a worker's compiled programs (dozens per task) are freed with it, so
         # memory stays that of one task (a run that reused workers ran out of 24 GiB beside other jobs).
+        # --quick's tasks are small: there the workers are reused (each fresh process costs an import of JAX).
         pool = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=context, initializer=_worker_init,
-                                                      initargs=(args.x64,), max_tasks_per_child=1)
+                                                      initargs=(args.x64,),
+                                                      max_tasks_per_child=None if args.quick else 1)
         mapper = pool.map
     try:
         tuning_started = time.perf_counter()
@@ -1156,7 +1216,8 @@ def main(argv=None) -> int:
                                             for f in ("kappa_spread", "offset_std", "heading_std", "noise_std")},
                                first_starts=np.asarray(c["q0"][:2], float).tolist())
                     for name, c in conditions.items()},
-        timing=dict(total_s=round(total, 1), cpu_s=round(cpu, 1), workers=args.workers, load_before=load_before,
+        timing=dict(total_s=round(total, 1), cpu_s=round(cpu, 1), workers=args.workers, fast_cpu_loops=fast_cpu_loops,
+                    load_before=load_before,
                     load_after=", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a",
                     compile_s=round(sum(c["compile_s"] for c in cells if not c["shared_run"]), 1),
                     batches_s=round(sum(c["wall_s"] for c in cells if not c["shared_run"]), 1)),

@@ -129,8 +129,9 @@ def test_raising_the_vessels_bezier_keeps_the_curve():
 
 @pytest.mark.slow
 def test_the_default_scenarios_and_their_needles():
-    specs = nb.load_scenarios(nb.DEFAULT_SCENARIOS)
-    assert list(specs) == list(nb.DEFAULT_SCENARIOS) and len(specs) == 17  # 8 + 4 planning problems
+    assert len(nb.DEFAULT_SCENARIOS) == 13  # the paper's 3, two obstacles, the vessel, 8 planning problems
+    specs = nb.load_scenarios(nb.ALL_SCENARIOS)
+    assert list(specs) == list(nb.ALL_SCENARIOS) and len(specs) == 17  # and 4 within a real needle's reach
     # The 6-DOF planning problems are within the needle's reach, the others are not.
     reach = nb.path_reach(specs)
     assert [name for name in specs if reach[name]["within_reach"]] == [

@@ -58,3 +58,17 @@ def test_tuned_text_and_table_rows():
     text = nb.paired_text({"comparison": comparison})
     assert text == "RMSE -0.0123 [-0.015, -0.009] mm better, success +3 [+0, +6] % n.s."
     assert nb.paired_text({}) == "-"
+
+
+def test_a_default_run_scores_the_stored_tuning_made_for_its_settings():
+    common = dict(scenarios=list(nb.DEFAULT_SCENARIOS), planning_path="detour", save_every=10, max_steps=0, seed=0,
+                  dtype="float32")
+    found = nb.stored_tuning(common, nb.TUNER)
+    assert found is not None and found.endswith("-tuning.json")
+    record = nb.load_tuned(found, common)  # the same check the table applies
+    assert set(nb.ALL_SCENARIOS) <= set(record["scenarios"])
+    # Other needles, another precision, another budget or a scenario it never tuned: tune first.
+    assert nb.stored_tuning(dict(common, seed=1), nb.TUNER) is None
+    assert nb.stored_tuning(dict(common, dtype="float64"), nb.TUNER) is None
+    assert nb.stored_tuning(common, dict(nb.TUNER, steps=13)) is None
+    assert nb.stored_tuning(dict(common, scenarios=["helix", "elsewhere"]), nb.TUNER) is None
