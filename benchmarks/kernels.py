@@ -4,7 +4,7 @@ For the paper's helix (float32, closed-form a11/a12, 14,000 steps) it measures, 
 a fresh process per XLA configuration (the option is read when the backend starts):
 
 * the compiled program: operations per step of the time loop (top-level HLO
-  instructions in the innermost ``while`` body: each is one dispatched kernel
+  instructions in the time step's ``while`` body: each is one dispatched kernel
   on CPU unless the loop is compiled whole), fusions, transcendentals written
   per step (counted inside the fused computations too);
 * one trajectory (N = 1): all rows (the default), the rows the metrics read
@@ -68,7 +68,7 @@ def _called(line: str) -> list[str]:
 
 
 def loop_profile(text: str) -> dict:
-    """Per-step counts of the innermost ``while`` body of a compiled HLO module."""
+    """Per-step counts of the largest ``while`` body (the time step) of a compiled HLO module."""
     blocks = _computations(text)
     bodies = []
     for lines in blocks.values():
@@ -76,9 +76,9 @@ def loop_profile(text: str) -> dict:
             if _opcode(line) == "while":
                 body = re.search(r"body=%?([\w.\-]+)", line).group(1)
                 bodies.append(body)
-    # The innermost body: one that contains no while of its own (the per-step one).
-    inner = [b for b in bodies if not any(_opcode(line) == "while" for line in blocks.get(b, []))]
-    body = max(inner or bodies, key=lambda b: len(blocks.get(b, [])))
+    # The per-step body: the largest one (the chunk loop of save_every only calls it; the
+    # Newton projection's loops inside it are counted as inner loops).
+    body = max(bodies, key=lambda b: len(blocks.get(b, [])))
 
     def transcendentals(name, seen):
         count = 0
@@ -94,7 +94,8 @@ def loop_profile(text: str) -> dict:
 
     ops = [_opcode(line) for line in blocks[body]]
     kernels = [op for op in ops if op not in _TRIVIAL]
-    return {"while_loops": len(bodies), "ops_per_step": len(kernels),
+    return {"while_loops": len(bodies), "inner_loops_per_step": sum(op == "while" for op in kernels),
+            "ops_per_step": len(kernels),
             "fusions_per_step": sum(op == "fusion" for op in kernels),
             "concatenates_per_step": sum(op == "concatenate" for op in kernels),
             "transcendentals_per_step": transcendentals(body, set())}
