@@ -8,9 +8,12 @@
   "auto", or ``--chunk``) with ``save_every = num_steps`` (start and end rows
   only); one call (compile included), its time and the peak resident memory
   of the process.
+* ``hosts``: N = 2048 trajectories (``--n``) in 1 process, then sharded over
+  2 local processes joined by ``jax.distributed`` (gloo collectives, one host
+  device each, as two hosts would be); prints both throughputs and the ratio.
 * ``single``: one configuration (``--n``, ``--chunk C|auto|none``, ``--devices``).
 
-Run: ``python benchmarks/scale.py devices|huge|single [--n N] [--steps S] [--chunk C]``
+Run: ``python benchmarks/scale.py devices|hosts|huge|single [--n N] [--steps S] [--chunk C]``
 """
 
 from __future__ import annotations
@@ -58,11 +61,14 @@ def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeat: bool
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("devices", "huge", "single"))
+    parser.add_argument("what", choices=("devices", "hosts", "huge", "single", "host"))
     parser.add_argument("--n", type=int)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--chunk", default="auto", help="chunk size, 'auto' (default) or 'none' (one vmap)")
     parser.add_argument("--devices", type=int, default=1)
+    parser.add_argument("--processes", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--process-id", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     args.chunk = None if args.chunk == "none" else args.chunk if args.chunk == "auto" else int(args.chunk)
     if args.what == "single":
@@ -78,6 +84,39 @@ def main() -> None:
             rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
             print(json.dumps(rows[-1]), flush=True)
         print(f"2 devices / 1 device throughput: {rows[1]['trajectory_steps_per_s'] / rows[0]['trajectory_steps_per_s']:.2f}")
+        return
+    if args.what == "host":  # one of --processes local processes
+        import jax
+
+        if args.processes > 1:
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+            jax.distributed.initialize(coordinator_address=f"127.0.0.1:{args.port}", num_processes=args.processes,
+                                       process_id=args.process_id)
+        row = _run(args.n, args.steps, len(jax.devices()), args.chunk)
+        if args.process_id == 0:
+            print(json.dumps(dict(row, processes=args.processes)))
+        return
+    if args.what == "hosts":
+        import socket
+
+        rows = []
+        for processes in (1, 2):
+            with socket.socket() as probe:
+                probe.bind(("127.0.0.1", 0))
+                port = probe.getsockname()[1]
+            env = dict(os.environ)
+            env.pop("XLA_FLAGS", None)
+            started = [subprocess.Popen([sys.executable, __file__, "host", "--n", str(args.n or 2048), "--steps",
+                                         str(args.steps), "--chunk", str(args.chunk).lower(), "--processes",
+                                         str(processes), "--process-id", str(i), "--port", str(port)],
+                                        stdout=subprocess.PIPE, text=True, env=env) for i in range(processes)]
+            outputs = [process.communicate()[0] for process in started]
+            if any(process.returncode for process in started):
+                raise SystemExit(f"scale.py hosts: a process of the {processes}-process run failed")
+            rows.append(json.loads(outputs[0].strip().splitlines()[-1]))
+            print(json.dumps(rows[-1]), flush=True)
+        print(f"2 processes / 1 process throughput: "
+              f"{rows[1]['trajectory_steps_per_s'] / rows[0]['trajectory_steps_per_s']:.2f}")
         return
     row = _run(args.n or 1_000_000, args.steps, 1, args.chunk, repeat=False)
     print(json.dumps(row))
