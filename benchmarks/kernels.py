@@ -5,8 +5,9 @@ a fresh process per XLA configuration (the option is read when the backend start
 
 * the compiled program: operations per step of the time loop (top-level HLO
   instructions in the time step's ``while`` body: each is one dispatched kernel
-  on CPU unless the loop is compiled whole), fusions, transcendentals written
-  per step (counted inside the fused computations too);
+  on CPU unless the loop is compiled whole), fusions, inner loops (the Newton
+  projection), transcendentals written per step (inside the fused computations
+  too, not inside the inner loops);
 * one trajectory (N = 1): all rows (the default), the rows the metrics read
   (``outputs=METRIC_OUTPUTS``), and the outcome and final state only
   (``outputs=(), save_every=num_steps``); medians of ``--repeats`` interleaved rounds;
@@ -94,7 +95,13 @@ def loop_profile(text: str) -> dict:
 
     ops = [_opcode(line) for line in blocks[body]]
     kernels = [op for op in ops if op not in _TRIVIAL]
-    return {"while_loops": len(bodies), "inner_loops_per_step": sum(op == "while" for op in kernels),
+    def runs_a_loop(line):  # a while, or a call of the computation XLA wraps a while in
+        if _opcode(line) == "while":
+            return True
+        callee = re.search(r"to_apply=%?([\w.\-]+)", line) if _opcode(line) == "call" else None
+        return bool(callee) and any(_opcode(inner) == "while" for inner in blocks.get(callee.group(1), []))
+
+    return {"while_loops": len(bodies), "inner_loops_per_step": sum(map(runs_a_loop, blocks[body])),
             "ops_per_step": len(kernels),
             "fusions_per_step": sum(op == "fusion" for op in kernels),
             "concatenates_per_step": sum(op == "concatenate" for op in kernels),
