@@ -18,46 +18,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def measure(platform: str, n: int, steps: int, repeats: int) -> dict:
-    import jax
-    import jax.numpy as jnp
+    """``scale.py``'s helix batch on ``platform``, the outcome and final state only."""
+    from scale import _run
 
-    import jneedle
-    from jneedle import scenarios
-
-    device = jax.devices(platform)[0]
-    scenario = scenarios.helix()
-    controller = jneedle.FLController(k1=float(scenario.k1), k2=float(scenario.k2),
-                                      kappa_hat=float(scenario.kappa_hat), lie_derivatives="closed_form")
-    with jax.default_device(device):
-        q0 = jnp.tile(jnp.asarray(scenario.q0, jnp.float32), (n, 1))
-        q0 = q0.at[:, 1].add(jnp.linspace(-0.1, 0.1, n, dtype=q0.dtype))
-
-        def once():
-            return jax.block_until_ready(jneedle.simulate_batch(
-                scenario.path, q0, controller, kappa=float(scenario.kappa), num_steps=steps,
-                target_depth=float(scenario.target_depth), save_every=steps, outputs=(),
-                chunk_size="auto" if platform == "cpu" else None))
-
-        start = time.perf_counter()
-        result = once()
-        first = time.perf_counter() - start
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            result = once()
-            times.append(time.perf_counter() - start)
-    run = statistics.median(times) if times else first
-    return {"platform": platform, "device": str(device), "N": n, "steps": steps, "first_call_s": first,
-            "run_s": run, "trajectory_steps_per_s": n * steps / run,
-            "succeeded": float(jnp.mean(result.succeeded))}
+    row = _run(n, steps, 1, "auto" if platform == "cpu" else None, repeats=repeats, outputs=(), platform=platform)
+    return dict(row, platform=platform)
 
 
 def main(argv=None) -> int:
@@ -93,7 +64,7 @@ def main(argv=None) -> int:
             rows.append(row)
             print(f"{platform:8s} {n:9d} {row['first_call_s']:8.2f} {row['run_s']:8.3f} "
                   f"{row['trajectory_steps_per_s']:13.3e}", flush=True)
-    rate = {(row["platform"], row["N"]): row["trajectory_steps_per_s"] for row in rows}
+    rate = {(row["platform"], row["n"]): row["trajectory_steps_per_s"] for row in rows}
     crossover = next((n for (platform, n) in sorted(rate) if platform == "gpu" and ("cpu", n) in rate
                       and rate["gpu", n] > rate["cpu", n]), None)
     if "gpu" in platforms:

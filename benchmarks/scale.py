@@ -27,7 +27,16 @@ import sys
 import time
 
 
-def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeat: bool = True) -> dict:
+def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeats: int = 1, outputs=None,
+         platform: str | None = None) -> dict:
+    """One batch of ``n`` helix trajectories: its first call, then the median of ``repeats`` calls (0: none).
+
+    ``outputs``: :func:`jneedle.simulate_batch`'s (None: every row field, at the
+    start and the end); ``platform``: run on that platform's first device.
+    """
+    import contextlib
+    import statistics
+
     import jax
     import jax.numpy as jnp
 
@@ -37,23 +46,26 @@ def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeat: bool
     scenario = scenarios.helix()
     controller = jneedle.FLController(k1=float(scenario.k1), k2=float(scenario.k2),
                                       kappa_hat=float(scenario.kappa_hat), lie_derivatives="closed_form")
-    q0 = jnp.tile(jnp.asarray(scenario.q0), (n, 1))
-    q0 = q0.at[:, 1].add(jnp.linspace(-0.1, 0.1, n, dtype=q0.dtype))
+    placed = jax.default_device(jax.devices(platform)[0]) if platform else contextlib.nullcontext()
+    with placed:
+        q0 = jnp.tile(jnp.asarray(scenario.q0), (n, 1))
+        q0 = q0.at[:, 1].add(jnp.linspace(-0.1, 0.1, n, dtype=q0.dtype))
 
-    def once():
-        return jax.block_until_ready(jneedle.simulate_batch(
-            scenario.path, q0, controller, kappa=float(scenario.kappa), num_steps=steps,
-            target_depth=float(scenario.target_depth), save_every=steps,
-            devices=jax.devices()[:devices] if devices > 1 else None, chunk_size=chunk))
+        def once():
+            return jax.block_until_ready(jneedle.simulate_batch(
+                scenario.path, q0, controller, kappa=float(scenario.kappa), num_steps=steps,
+                target_depth=float(scenario.target_depth), save_every=steps, outputs=outputs,
+                devices=jax.devices()[:devices] if devices > 1 else None, chunk_size=chunk))
 
-    start = time.perf_counter()
-    result = once()
-    first = time.perf_counter() - start
-    run = first
-    if repeat:
         start = time.perf_counter()
         result = once()
-        run = time.perf_counter() - start
+        first = time.perf_counter() - start
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            result = once()
+            times.append(time.perf_counter() - start)
+    run = statistics.median(times) if times else first
     return {"n": n, "steps": steps, "devices": devices, "chunk_size": chunk, "first_call_s": first, "run_s": run,
             "trajectory_steps_per_s": n * steps / run, "succeeded": float(jnp.mean(result.succeeded)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -118,7 +130,7 @@ def main() -> None:
         print(f"2 processes / 1 process throughput: "
               f"{rows[1]['trajectory_steps_per_s'] / rows[0]['trajectory_steps_per_s']:.2f}")
         return
-    row = _run(args.n or 1_000_000, args.steps, 1, args.chunk, repeat=False)
+    row = _run(args.n or 1_000_000, args.steps, 1, args.chunk, repeats=0)
     print(json.dumps(row))
 
 

@@ -549,21 +549,15 @@ def _check_outputs(outputs, owner) -> tuple[str, ...]:
     """``outputs`` as a tuple in :data:`OUTPUTS` order (None: all of them)."""
     if outputs is None:
         return OUTPUTS
-    if isinstance(outputs, str) or not all(isinstance(name, str) for name in _as_sequence(outputs)):
+    names = tuple(outputs) if isinstance(outputs, (tuple, list, set, frozenset)) else None
+    if names is None or not all(isinstance(name, str) for name in names):
         raise ValueError(f"{owner}: `outputs` must be a sequence of field names such as ('state', 'distance'), "
                          f"or None for all; got {outputs!r}.")
-    unknown = [name for name in outputs if name not in OUTPUTS]
+    unknown = [name for name in names if name not in OUTPUTS]
     if unknown:
         raise ValueError(f"{owner}: `outputs` has unknown field(s) {', '.join(map(repr, unknown))}; "
                          f"allowed: {', '.join(OUTPUTS)} (status and last_state are always returned).")
-    return tuple(name for name in OUTPUTS if name in outputs)
-
-
-def _as_sequence(x):
-    try:
-        return list(x)
-    except TypeError:
-        return [None]
+    return tuple(name for name in OUTPUTS if name in names)
 
 
 def _prepare(q0, owner, batched):

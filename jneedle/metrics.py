@@ -28,8 +28,8 @@ from jneedle._pytree import pytree_dataclass
 from jneedle.paths import Path
 from jneedle.closed_loop import Trajectory
 
-__all__ = ["METRIC_OUTPUTS", "TrackingMetrics", "clearance", "depth_parameter", "lateral_errors", "rmse", "saturated_fraction",
-           "target_error", "tracking_metrics"]
+__all__ = ["METRIC_OUTPUTS", "TrackingMetrics", "clearance", "depth_parameter", "lateral_errors", "rmse",
+           "saturated_fraction", "target_error", "tracking_metrics"]
 
 #: The row fields :func:`tracking_metrics` reads (``simulate(outputs=METRIC_OUTPUTS)``).
 METRIC_OUTPUTS = ("state", "omega", "distance", "active")

@@ -100,3 +100,21 @@ def test_bad_outputs_are_refused_before_tracing(outputs, message):
         _run(outputs=outputs)
     with pytest.raises(ValueError, match="simulate_batch: .*" + message):
         jneedle.simulate_batch(HELIX, Q0[None], FL, kappa=0.002, num_steps=10, outputs=outputs)
+
+
+def test_a_nan_dropout_still_fails_with_no_rows_saved():
+    noise = jnp.zeros((STEPS + 1, 3)).at[50, 1].set(jnp.nan)
+    bare = jax.jit(lambda noise: _run(position_noise=noise, outputs=(), save_every=STEPS))(noise)
+    assert int(bare.status) == jneedle.Status.nonfinite  # never absorbed into success
+    full = jax.jit(lambda noise: _run(position_noise=noise))(noise)  # concrete NaN is refused before tracing
+    np.testing.assert_array_equal(bare.final_state, full.final_state)  # frozen at the last good state
+    assert np.all(np.isfinite(bare.final_state))
+
+
+def test_float32_and_a_tiny_theta_give_the_same_final_state_with_or_without_rows():
+    q0 = Q0.astype(jnp.float32).at[4].set(1e-4)
+    lean = jneedle.simulate(HELIX, q0, FL, kappa=0.002, num_steps=STEPS, outputs=(), save_every=STEPS)
+    full = jneedle.simulate(HELIX, q0, FL, kappa=0.002, num_steps=STEPS)
+    assert lean.final_state.dtype == jnp.float32
+    assert int(lean.status) == int(full.status)
+    np.testing.assert_allclose(lean.final_state, full.final_state, rtol=0, atol=1e-4)
