@@ -142,14 +142,17 @@ def _increment(q: jax.Array, v: ArrayLike, omega: ArrayLike, kappa: ArrayLike, d
     # theta +- phi are linear in time with rates a +- w: integrate sin/cos of
     # them exactly, evaluated at the midpoint of the step times a sinc.
     plus_rate, minus_rate = theta_rate + omega, theta_rate - omega
-    plus_mid = theta + phi + plus_rate * half
-    minus_mid = theta - phi + minus_rate * half
-    plus_sinc, minus_sinc = sinc(plus_rate * half), sinc(minus_rate * half)
+    # The three angles and the three half-angle rates as one vector each, so
+    # that sin/cos/sinc run over one array (vectorized across a batch) rather
+    # than inside the concatenation of the result.
+    angles = jnp.stack([theta + theta_rate * half, theta + phi + plus_rate * half, theta - phi + minus_rate * half])
+    sines, cosines = jnp.sin(angles), jnp.cos(angles)
+    sincs = sinc(jnp.stack([theta_rate, plus_rate, minus_rate]) * half)
     distance = v * dt
     return jnp.stack([
-        distance * jnp.cos(theta + theta_rate * half) * sinc(theta_rate * half),
-        0.5 * distance * (jnp.sin(plus_mid) * plus_sinc + jnp.sin(minus_mid) * minus_sinc),
-        0.5 * distance * (jnp.cos(minus_mid) * minus_sinc - jnp.cos(plus_mid) * plus_sinc),
+        distance * cosines[0] * sincs[0],
+        0.5 * distance * (sines[1] * sincs[1] + sines[2] * sincs[2]),
+        0.5 * distance * (cosines[2] * sincs[2] - cosines[1] * sincs[1]),
         omega * dt,
         theta_rate * dt,
     ])
