@@ -12,6 +12,10 @@ a fresh process per XLA configuration (the option is read when the backend start
   (``outputs=METRIC_OUTPUTS``), and the outcome and final state only
   (``outputs=(), save_every=num_steps``); medians of ``--repeats`` interleaved rounds;
 * a batch (N = ``--batch``, ``--batch-steps`` steps): trajectory-steps/s, final state only;
+* with ``--profile`` (XLA's defaults only: the one-kernel loop has no parts
+  to time), where the batch's time goes: ``jax.profiler`` traces one batch
+  run and reports each compiled kernel's time in ns per trajectory-step, the
+  largest first, with what it computes (its fused operations);
 * a lean-step floor written here: a ``lax.scan`` over one ``(N, 5)`` carry
   with 12 transcendentals per step and no loop logic, same N and steps; every
   contender is printed as a ratio to it.
@@ -21,7 +25,7 @@ Configurations: XLA's defaults, and ``jneedle.xla_flags.use_fast_cpu_loops()``
 final states (float32, printed: the one-kernel loop rounds differently, and
 the paper's gains are chaotic, so they agree only at first).
 
-Run: ``python benchmarks/kernels.py [--repeats 5] [--batch 1024] [--json FILE]``
+Run: ``python benchmarks/kernels.py [--repeats 5] [--batch 1024] [--profile] [--json FILE]``
 """
 
 from __future__ import annotations
@@ -122,6 +126,57 @@ def _lean_floor(jax, jnp, n, steps, dtype):
     return run, jnp.tile(jnp.asarray([0.0, 0.1, 0.0, 0.0, 0.1], dtype), (n, 1))
 
 
+def kernel_times(trace_events: list[dict], hlo_text: str, trajectory_steps: int, top: int = 12) -> list[dict]:
+    """The ``top`` costliest kernels of a profiled run: ns per trajectory-step, calls, what each fuses.
+
+    Args:
+        trace_events: the ``traceEvents`` of a ``jax.profiler`` trace (complete events, ``ph = "X"``, us).
+        hlo_text: the compiled module's text, to name what each kernel computes.
+        trajectory_steps: trajectories x steps of the profiled run.
+        top: how many kernels to report.
+    """
+    import collections
+
+    total, calls = collections.Counter(), collections.Counter()
+    for event in trace_events:
+        name = event.get("name", "")
+        # Python frames ($...), the executor's own spans and the loops (which contain the kernels).
+        if event.get("ph") != "X" or name.startswith(("$", "Thunk", "Pjit")) or name.startswith("while"):
+            continue
+        total[name] += event["dur"]
+        calls[name] += 1
+    blocks = _computations(hlo_text)
+    rows = []
+    for name, microseconds in total.most_common(top):
+        line = next((line for block in blocks.values() for line in block
+                     if re.match(r"(ROOT )?%?" + re.escape(name) + r" =", line)), "")
+        callee = re.search(r"calls=%?([\w.\-]+)", line)
+        inner = [_opcode(inner) for inner in blocks.get(callee.group(1), [])] if callee else [_opcode(line)]
+        fused = collections.Counter(op for op in inner if op not in _TRIVIAL | {"broadcast", "slice"})
+        rows.append({"kernel": name, "ns_per_trajectory_step": 1e3 * microseconds / trajectory_steps,
+                     "calls": calls[name], "transcendentals": sum(fused[op] for op in _TRANSCENDENTAL),
+                     "operations": sum(fused.values()), "concatenate": fused["concatenate"] > 0,
+                     "shape": (re.search(r"=\s*(\([^=]*?\)|\S+)", line).group(1) if line else "")})
+    return rows
+
+
+def _profile_batch(jax, run_batch, lowered_text, trajectory_steps) -> dict:
+    """Traces one run of ``run_batch`` and returns :func:`kernel_times` and the total kernel time."""
+    import glob
+    import gzip
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as directory:
+        with jax.profiler.trace(directory):
+            run_batch()
+        trace = glob.glob(os.path.join(directory, "**", "*.trace.json.gz"), recursive=True)
+        with gzip.open(trace[0]) as handle:
+            events = json.load(handle)["traceEvents"]
+    everything = kernel_times(events, lowered_text, trajectory_steps, top=10_000)
+    return {"kernels": everything[:15],
+            "total_ns_per_trajectory_step": sum(row["ns_per_trajectory_step"] for row in everything)}
+
+
 def _time(call, repeats):
     """(first call s, median of ``repeats`` later calls s)."""
     start = time.perf_counter()
@@ -213,6 +268,14 @@ def child(args) -> dict:
     result["batch"] = {name: {"N": n, "steps": batch_steps, "run_s": statistics.median(times),
                               "trajectory_steps_per_s": n * batch_steps / statistics.median(times)}
                        for name, times in batch_rounds.items()}
+    if args.profile and not fast:
+        # The traced program and the text that names its kernels must be the same executable.
+        batch_jit = jax.jit(lambda starts: jneedle.simulate_batch(
+            scenario.path, starts, controller, num_steps=batch_steps, outputs=(), save_every=batch_steps, **options))
+        compiled = batch_jit.lower(starts).compile()
+        jax.block_until_ready(compiled(starts))
+        result["batch_profile"] = _profile_batch(jax, lambda: jax.block_until_ready(compiled(starts)),
+                                                 compiled.as_text(), n * batch_steps)
     return result
 
 
@@ -232,6 +295,16 @@ def _print(results: list[dict]) -> None:
         for name, timing in result["batch"].items():
             print(f"{result['config']:8s} {name:16s} {timing['N']:6d} {timing['steps']:6d} "
                   f"{timing['trajectory_steps_per_s']:13.3e} {timing['trajectory_steps_per_s'] / floor:8.2f}")
+    for result in results:
+        if "batch_profile" in result:
+            profile = result["batch_profile"]
+            print(f"\nwhere the batch's time goes ({result['config']}, N = {result['batch']['final only']['N']}): "
+                  f"{profile['total_ns_per_trajectory_step']:.0f} ns per trajectory-step in kernels")
+            print(f"{'ns/ts':>7s} {'calls':>6s} {'transc.':>7s} {'ops':>4s} {'concat':>6s} kernel (shape)")
+            for row in profile["kernels"]:
+                print(f"{row['ns_per_trajectory_step']:7.1f} {row['calls']:6d} {row['transcendentals']:7d} "
+                      f"{row['operations']:4d} {'yes' if row['concatenate'] else '':>6s} {row['kernel']} "
+                      f"({row['shape']})")
     if len(results) == 2:
         default, fast = results
         for name in ("all rows", "metric rows", "final only"):
@@ -253,6 +326,8 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-steps", type=int, default=2_000)
     parser.add_argument("--configs", default="default,fast")
     parser.add_argument("--config", help=argparse.SUPPRESS)
+    parser.add_argument("--profile", action="store_true",
+                        help="trace the batch (default XLA config) and print each kernel's ns per trajectory-step")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
     if args.config:
@@ -265,6 +340,7 @@ def main(argv=None) -> int:
         environment = dict(os.environ)
         command = [sys.executable, os.path.abspath(__file__), "--config", config, "--repeats", str(args.repeats),
                    "--steps", str(args.steps), "--batch", str(args.batch), "--batch-steps", str(args.batch_steps)]
+        command += ["--profile"] if args.profile else []
         output = subprocess.run(command, env=environment, check=True, capture_output=True, text=True).stdout
         results.append(json.loads(output.strip().splitlines()[-1]))
         print(f"{config}: done ({results[-1]['use_fast_cpu_loops']})", flush=True)

@@ -93,7 +93,15 @@ def rotation_matrix(phi: ArrayLike, theta: ArrayLike) -> jnp.ndarray:
     Returns:
         ``(..., 3, 3)`` rotation matrix; its first column is the tip direction.
     """
-    return rot_x(phi) @ rot_z(theta)
+    # The product Rx(phi) Rz(theta) written out: the same values as the matrix
+    # product (its other terms are exact zeros), without a 3x3 matmul per step.
+    phi, theta = jnp.asarray(phi), jnp.asarray(theta)
+    cos_phi, sin_phi, cos_theta, sin_theta = jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta)
+    zero = jnp.zeros_like(cos_phi * cos_theta)
+    rows = [[cos_theta, -sin_theta, zero],
+            [cos_phi * sin_theta, cos_phi * cos_theta, -sin_phi],
+            [sin_phi * sin_theta, sin_phi * cos_theta, cos_phi]]
+    return jnp.stack([jnp.stack(jnp.broadcast_arrays(*row), axis=-1) for row in rows], axis=-2)
 
 
 def tip_direction(q: ArrayLike) -> jnp.ndarray:
