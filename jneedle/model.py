@@ -43,7 +43,6 @@ from jax.typing import ArrayLike
 
 from jneedle import _validate
 from jneedle.numerics import compensated_add, sinc
-from jneedle.rotations import rot_x, rot_z
 
 __all__ = [
     "STATE_SIZE",

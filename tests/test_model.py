@@ -563,6 +563,20 @@ def test_rotation_matrix_batched(rng):
         np.testing.assert_allclose(batch[i], rot_x_np(phis[i]) @ rot_z_np(thetas[i]), rtol=0, atol=1e-15)
 
 
+def test_rotation_matrix_is_the_product_bit_for_bit(rng):
+    """Written out, it is still Rx(phi) Rz(theta): the product's other terms are exact zeros."""
+    from jneedle.rotations import rot_x, rot_z
+
+    phis, thetas = rng.uniform(-7, 7, (2, 50))
+    for dtype in (jnp.float64, jnp.float32):
+        phi, theta = jnp.asarray(phis, dtype), jnp.asarray(thetas, dtype)
+        written = np.asarray(jax.vmap(model.rotation_matrix)(phi, theta))
+        product = np.asarray(jax.vmap(lambda a, b: rot_x(a) @ rot_z(b))(phi, theta))
+        assert written.dtype == dtype
+        np.testing.assert_array_equal(written, product)
+    assert model.rotation_matrix(jnp.zeros(4), 0.1).shape == (4, 3, 3)  # one angle broadcast against the other
+
+
 def test_velocity_is_along_tip_direction_and_body_rates():
     """p' = v e and R' = R [W]x with W = (omega cos th, -omega sin th, kappa v) (docs/equations.md sec. 1)."""
     q = jnp.array([1.0, -2.0, 0.5, 0.8, 0.3])
