@@ -42,9 +42,8 @@ the target, no collision, margin kept; share), the total shaft rotation
 periods at ``|omega| = omega_max``, median) and the wall time of the batch
 (after compile; the compile time is reported on its own). Rows are saved every
 ``--save-every`` periods; the rotation and the saturation are nevertheless
-exact, counted in every period by a wrapper around the controller
-(:class:`Instrumented`) that reports its running totals in the rows' ``u2`` and
-``omega_raw`` columns (which the loop only saves).
+exact: the loop's running totals (``jneedle.TOTALS``: ``rotation``,
+``saturated_steps``, ``active_steps``) count every period the needle advanced.
 
 Outputs: a Markdown table (printed, and the page ``--docs``), the JSON
 ``--json`` (atomic write) and one PNG per scenario in ``--out``: the
@@ -86,75 +85,6 @@ VESSEL_FILE = os.path.join("examples", "scenarios", "vessel.json")
 TARGET_RADIUS = 0.5  # mm, jneedle.evaluation's default
 FIGURE_SCENARIO = "helix"  # the figure copied next to the JSON for docs/needlebench.md
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-# ------------------------------------------------------------------------------------------------------------------
-# The controller wrapper that counts rotation and saturation in every period.
-
-_INSTRUMENTED = None
-
-
-def instrumented_class():
-    """:class:`Instrumented`, defined on first use (it needs JAX, which the parent imports late)."""
-    global _INSTRUMENTED
-    if _INSTRUMENTED is not None:
-        return _INSTRUMENTED
-    import jax.numpy as jnp
-
-    from jneedle._pytree import pytree_dataclass
-
-    @pytree_dataclass
-    class Instrumented:
-        """A controller part that runs ``inner`` and counts, in every period, ``|omega| dt`` and saturation.
-
-        Its command is ``inner``'s, except two columns the loop only saves: ``u2`` is the
-        rotation ``sum |omega_j| dt`` (rad, Kahan-summed) and ``omega_raw`` the share of
-        periods at ``|omega_j| >= omega_max (1 - 1e-6)`` (``jneedle.metrics.saturated_fraction``'s
-        test), both over the periods ``j`` *before* this one: every one of them was applied
-        (the loop zeroes only the command of the period it stops in). The memory freezes with
-        the needle, so the last row holds the totals of the whole insertion.
-        """
-
-        inner: object
-
-        @property
-        def kappa_hat(self):
-            return self.inner.kappa_hat
-
-        @property
-        def newton_steps(self):
-            return getattr(self.inner, "newton_steps", 3)
-
-        def check(self):
-            self.inner.check()
-            return self
-
-        def check_period(self, dt):
-            if callable(getattr(self.inner, "check_period", None)):
-                self.inner.check_period(dt)
-            return self
-
-        def init(self):
-            dtype = jnp.result_type(self.inner.kappa_hat)
-            zero = jnp.zeros((), dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float))
-            return self.inner.init(), zero, zero, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
-
-        def command(self, path, q_hat, u, v, memory, *, dt):
-            inner_memory, total, compensation, saturated, periods = memory
-            command, inner_memory = self.inner.command(path, q_hat, u, v, inner_memory, dt=dt)
-            dtype = total.dtype
-            share = saturated.astype(dtype) / jnp.maximum(periods, 1).astype(dtype)
-            report = dataclasses.replace(command, u2=total, omega_raw=share)
-            magnitude = jnp.abs(command.omega).astype(dtype)
-            magnitude = jnp.where(jnp.isfinite(magnitude), magnitude, 0.0)
-            increment = magnitude * jnp.asarray(dt, dtype) - compensation  # Kahan's compensated sum
-            updated = total + increment
-            compensation = (updated - total) - increment
-            at_limit = magnitude >= jnp.asarray(command.limit, dtype) * (1 - 1e-6)
-            return report, (inner_memory, updated, compensation, saturated + at_limit.astype(jnp.int32), periods + 1)
-
-    _INSTRUMENTED = Instrumented
-    return Instrumented
-
 
 # ------------------------------------------------------------------------------------------------------------------
 # Scenarios, conditions, parts.
@@ -386,7 +316,7 @@ def _run_batch(task, scenario, controller, conditions):
     steps = horizon(scenario, task["save_every"], task["max_steps"])
     compiled_before = _COMPILE_SECONDS[0]
     clock = time.perf_counter()
-    trajectories = scenario.run(controller=instrumented_class()(inner=controller), q0=q0, kappa=kappa,
+    trajectories = scenario.run(controller=controller, q0=q0, kappa=kappa,
                                 num_steps=steps, save_every=task["save_every"], plant=make_plant(plant_name),
                                 sensor=make_sensor(sensor_name, scenario), key=key)
     jax.block_until_ready(trajectories)
@@ -404,8 +334,9 @@ def _score(task, spec, trajectories, conditions, wall, compile_seconds, shared_r
 
     controller_name, plant_name, sensor_name = task["cell"]
     member = spec["scenario"]
-    rotation = np.asarray(trajectories.u2[:, -1], float) / (2 * math.pi)
-    saturated = np.asarray(trajectories.omega_raw[:, -1], float)
+    rotation = np.asarray(trajectories.rotation, float) / (2 * math.pi)
+    saturated = (np.asarray(trajectories.saturated_steps, float)
+                 / np.maximum(np.asarray(trajectories.active_steps, float), 1))
     clock, compiled = time.perf_counter(), _COMPILE_SECONDS[0]
     result = evaluation.batch_outcomes(member.path, trajectories, target=member.target, obstacles=member.obstacles,
                                        omega_max=float(member.omega_max), margin=spec["margin"],

@@ -24,7 +24,7 @@ The library never enables float64 by itself: call
 from jneedle import (checkpoints, closed_loop, control, duty_cycling, ekf, frenet, io, metrics, model, numerics,
                      objectives, obstacles, paths, plants, rotations, scenario_file, scenarios, se3, sensing,
                      sliding_mode, state_estimation, tunable, tuning, xla_flags)
-from jneedle.closed_loop import OUTPUTS, Status, Trajectory, shard_batch, simulate, simulate_batch
+from jneedle.closed_loop import OUTPUTS, TOTALS, Status, Trajectory, shard_batch, simulate, simulate_batch
 from jneedle.control import ChainedForm, FLCommand, FLController, chained_form, fl_omega, saturate
 from jneedle.duty_cycling import DutyCycling
 from jneedle.ekf import ExtendedKalman, UnicycleKalman
@@ -88,6 +88,7 @@ __all__ = [
     "SlidingMode",
     "Sphere",
     "Status",
+    "TOTALS",
     "TorsionalLag",
     "TrackingMetrics",
     "Trajectory",

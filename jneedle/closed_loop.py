@@ -51,14 +51,14 @@ from jneedle import _validate
 from jneedle._pytree import pytree_dataclass
 from jneedle.control import MIN_ALIGNMENT, MIN_TUBE, FLController
 from jneedle.frenet import _check_path, frame_from_geometry, project
-from jneedle.numerics import cast_floating
+from jneedle.numerics import cast_floating, compensated_add
 from jneedle.paths import Path
 from jneedle.plants import ReducedBicycle
 from jneedle.sensing import PerfectSensor
 from jneedle.state_estimation import IntegratedCurvature
 
-__all__ = ["AUTO_CHUNK_SIZE", "OUTPUTS", "START_BEHIND_TOLERANCE", "Status", "Trajectory", "shard_batch", "simulate",
-           "simulate_batch"]
+__all__ = ["AUTO_CHUNK_SIZE", "OUTPUTS", "START_BEHIND_TOLERANCE", "Status", "TOTALS", "Trajectory", "shard_batch",
+           "simulate", "simulate_batch"]
 
 
 
@@ -86,6 +86,13 @@ class Status(enum.IntEnum):
 OUTPUTS = ("time", "state", "state_estimate", "omega", "omega_raw", "u", "s", "dn", "db", "distance", "z2", "z3",
            "u1", "u2", "a11", "a12", "alignment", "active")
 
+#: Running totals over every period the needle advanced, whatever ``save_every`` keeps
+#: (one value per trajectory); ``simulate(outputs=...)`` picks among them like rows.
+TOTALS = ("rotation", "saturated_steps", "active_steps")
+
+#: ``|omega| >= limit (1 - this)`` counts as saturated (as :func:`jneedle.metrics.saturated_fraction`).
+SATURATION_TOLERANCE = 1e-6
+
 
 @pytree_dataclass
 class Trajectory:
@@ -95,7 +102,8 @@ class Trajectory:
     up to the first multiple of ``se`` at or beyond ``num_steps`` (``N`` below
     stands for the number of rows less one). A row field that the rollout was
     not asked for (``simulate(outputs=...)``) is None; ``status`` and
-    ``last_state`` are always there.
+    ``last_state`` are always there. The totals (:data:`TOTALS`) count every
+    period the needle advanced, including those between saved rows.
 
     Attributes:
         status: ``()`` int, a :class:`Status` code.
@@ -119,6 +127,11 @@ class Trajectory:
         alignment: ``(N + 1,)`` ``e.t``, cosine between the (estimated) tip direction and
             the path tangent; the law is singular where it reaches 0.
         active: ``(N + 1,)`` bool, True for rows reached before the trajectory stopped.
+        rotation: ``()`` total rotation ``sum |omega| dt`` over the periods applied (rad; Kahan-summed).
+        saturated_steps: ``()`` int, periods applied with ``|omega|`` at the controller's limit
+            (``>= limit (1 - 1e-6)``, the drilling limit included).
+        active_steps: ``()`` int, periods applied (the needle advanced); the saturated
+            share is ``saturated_steps / active_steps``.
     """
 
     status: jax.Array
@@ -141,6 +154,9 @@ class Trajectory:
     a12: jax.Array | None = None
     alignment: jax.Array | None = None
     active: jax.Array | None = None
+    rotation: jax.Array | None = None
+    saturated_steps: jax.Array | None = None
+    active_steps: jax.Array | None = None
 
     def require(self, *fields: str, owner: str) -> "Trajectory":
         """Returns ``self``; raises if a field that ``owner`` reads was not saved (``simulate(outputs=...)``)."""
@@ -168,7 +184,8 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
              estimator, num_steps, checkpoint, truncate=0, save_every=1, outputs=OUTPUTS):
     dtype = q0.dtype
     # The row fields the loop keeps (the arc length is computed from u after it).
-    saved = set(outputs) | ({"u"} if "s" in outputs else set())
+    saved = (set(outputs) - set(TOTALS)) | ({"u"} if "s" in outputs else set())
+    totals = tuple(name for name in TOTALS if name in outputs)
     kappa, v, dt, target_depth, theta0_hat = (jnp.asarray(x, dtype) for x in (kappa, v, dt, target_depth, theta0_hat))
     _, u_max = path.domain
     noisy = position_noise is not None
@@ -188,7 +205,7 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     estimator_state = estimator.init(frame0, plant.encoder(plant_state), theta0_hat)
 
     def body(carry, noise):
-        plant_state, sensor_state, estimator_state, memory, last_omega, u_guess, done, status, k = carry
+        plant_state, sensor_state, estimator_state, memory, last_omega, u_guess, done, status, k, sums = carry
         if truncate:
             # Truncated backpropagation: every `truncate` steps the carried
             # state stops the gradient (values unchanged), so gradients only
@@ -244,10 +261,18 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         estimator_next = estimator.advance(estimator_seen, q_hat, v=v, omega=omega, dt=dt,
                                            kappa_hat=controller.kappa_hat)
         keep = lambda old, new: jax.tree.map(lambda a, b: jnp.where(frozen, a, b), old, new)  # noqa: E731
+        if totals:
+            # Only periods that moved the needle count (a frozen one applies nothing).
+            rotation, compensation, saturated, applied = sums
+            magnitude = jnp.where(frozen, 0.0, jnp.abs(omega))
+            rotation, compensation = compensated_add(rotation, compensation, magnitude * dt)
+            at_limit = ~frozen & (magnitude >= command.limit * (1 - SATURATION_TOLERANCE))
+            sums = (rotation, compensation, saturated + at_limit.astype(jnp.int32),
+                    applied + (~frozen).astype(jnp.int32))
         carry = (keep(plant_state, plant_next), keep(sensor_state, sensor_next),
                  keep(estimator_state, estimator_next), keep(memory, memory_next),
                  omega if hold_command else last_omega,
-                 jnp.where(frozen, u_guess, u), done | frozen, new_status, k + 1)
+                 jnp.where(frozen, u_guess, u), done | frozen, new_status, k + 1, sums)
         row = dict(
             time=elapsed,
             state=q,
@@ -274,8 +299,10 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         body = jax.checkpoint(body)
     # The last command is carried only by a sensor that holds it between frames.
     last_omega = jnp.zeros((), dtype) if hold_command else ()
+    zero, count = jnp.zeros((), dtype), jnp.zeros((), jnp.int32)
+    sums = (zero, zero, count, count) if totals else ()
     init = (plant_state, sensor_state, estimator_state, controller.init(), last_omega, u_start, jnp.asarray(False),
-            jnp.asarray(Status.ok, jnp.int32), k0)
+            jnp.asarray(Status.ok, jnp.int32), k0, sums)
     status_index = 7
     # Rows are saved every `save_every` steps, at k = 0, se, ..., M with M the
     # multiple of se at or above num_steps; steps past num_steps are frozen
@@ -308,6 +335,9 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
         # and nothing inside the loop depends on it.
         rows["s"] = jax.vmap(path.arc_length)(rows["u"])
     rows = {name: value for name, value in rows.items() if name in outputs}
+    if totals:
+        rotation, _, saturated, applied = carry[-1]
+        rows.update({name: value for name, value in zip(TOTALS, (rotation, saturated, applied)) if name in totals})
     return Trajectory(status=status, last_state=plant.tip(carry[0]), **rows)
 
 
@@ -546,18 +576,19 @@ def _check_save_every(save_every, owner) -> int:
 
 
 def _check_outputs(outputs, owner) -> tuple[str, ...]:
-    """``outputs`` as a tuple in :data:`OUTPUTS` order (None: all of them)."""
+    """``outputs`` as a tuple in :data:`OUTPUTS` then :data:`TOTALS` order (None: all of them)."""
     if outputs is None:
-        return OUTPUTS
+        return OUTPUTS + TOTALS
     names = tuple(outputs) if isinstance(outputs, (tuple, list, set, frozenset)) else None
     if names is None or not all(isinstance(name, str) for name in names):
         raise ValueError(f"{owner}: `outputs` must be a sequence of field names such as ('state', 'distance'), "
                          f"or None for all; got {outputs!r}.")
-    unknown = [name for name in names if name not in OUTPUTS]
+    unknown = [name for name in names if name not in OUTPUTS + TOTALS]
     if unknown:
         raise ValueError(f"{owner}: `outputs` has unknown field(s) {', '.join(map(repr, unknown))}; "
-                         f"allowed: {', '.join(OUTPUTS)} (status and last_state are always returned).")
-    return tuple(name for name in OUTPUTS if name in names)
+                         f"allowed: rows {', '.join(OUTPUTS)}; totals {', '.join(TOTALS)} "
+                         f"(status and last_state are always returned).")
+    return tuple(name for name in OUTPUTS + TOTALS if name in names)
 
 
 def _prepare(q0, owner, batched):
@@ -626,9 +657,11 @@ def simulate(
             num_steps`` keeps the start and the end only. The dynamics are
             unchanged: the same states at the saved steps.
         outputs: the row fields to compute and keep (static), a sequence of
-            names from :data:`OUTPUTS`, e.g. ``("state", "distance", "active")``;
-            the others are None in the result and cost nothing. Default None:
-            every field. ``status`` and ``last_state`` are always returned, so
+            names from :data:`OUTPUTS`, e.g. ``("state", "distance", "active")``,
+            and of the running totals :data:`TOTALS` (``"rotation"``,
+            ``"saturated_steps"``, ``"active_steps"``: over every period, whatever
+            ``save_every`` keeps); the others are None in the result and cost
+            nothing. Default None: every field and total. ``status`` and ``last_state`` are always returned, so
             ``outputs=()`` with ``save_every=num_steps`` is the cheapest run
             (the outcome and the final state). The states are the same whatever
             is asked for.

@@ -84,39 +84,6 @@ def test_quick_run_has_every_cell_finite_numbers_and_the_same_needles_everywhere
         assert figure.exists() and figure.stat().st_size > 1000
 
 
-def _line_run(controller, save_every, num_steps=400):
-    line = jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=140.0)
-    q0 = jnp.array([0.0, 0.3, -0.2, 0.0, 0.05])
-    wrapped = nb.instrumented_class()(inner=controller)
-    return jneedle.simulate(line, q0, wrapped, kappa=0.002, num_steps=num_steps, save_every=save_every,
-                            plant=jneedle.Unicycle())
-
-
-@pytest.mark.parametrize("kind", ["fl", "duty"])
-def test_the_counters_are_exact_in_every_period_whatever_the_rows_kept(kind):
-    controller = (jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022) if kind == "fl" else
-                  jneedle.DutyCycling(kappa_hat=0.0022, cycle_steps=50))
-    every = _line_run(controller, 1)
-    active = np.asarray(every.active)
-    omega = np.asarray(every.omega)[active]
-    # The last active row is the period the loop stopped in (its command is zeroed); every earlier one was applied.
-    turns = np.sum(np.abs(omega)) * 0.01
-    assert float(every.u2[-1]) == pytest.approx(turns, rel=1e-12, abs=1e-12)
-    periods = int(np.sum(active)) - 1
-    saturated = np.sum(np.abs(omega[:periods]) >= 10.0 * (1 - 1e-6)) / periods
-    assert saturated == 1.0 if kind == "fl" else 0 < saturated < 1  # FL spins at the limit near a line
-    assert float(every.omega_raw[-1]) == pytest.approx(saturated, rel=1e-12)
-    # The wrapper changes nothing of the dynamics, and with rows every 10 periods the totals are the same.
-    plain = jneedle.simulate(jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=140.0),
-                             jnp.array([0.0, 0.3, -0.2, 0.0, 0.05]), controller, kappa=0.002, num_steps=400,
-                             plant=jneedle.Unicycle())
-    np.testing.assert_array_equal(np.asarray(plain.state), np.asarray(every.state))
-    np.testing.assert_array_equal(np.asarray(plain.omega), np.asarray(every.omega))
-    sparse = _line_run(controller, 10)
-    assert float(sparse.u2[-1]) == pytest.approx(float(every.u2[-1]), rel=1e-12)
-    assert float(sparse.omega_raw[-1]) == pytest.approx(float(every.omega_raw[-1]), rel=1e-12)
-
-
 def test_raising_the_vessels_bezier_keeps_the_curve():
     setup = jneedle.scenario_file.load_scenario(os.path.join(ROOT, nb.VESSEL_FILE))
     original = setup.scenario.path

@@ -90,7 +90,7 @@ def test_a_metric_names_the_rows_it_lacks():
 
 
 @pytest.mark.parametrize("outputs, message", [
-    (("state", "speed"), r"unknown field\(s\) 'speed'; allowed: time, state"),
+    (("state", "speed"), r"unknown field\(s\) 'speed'; allowed: rows time, state"),
     ("state", r"`outputs` must be a sequence of field names"),
     ((1, 2), r"`outputs` must be a sequence of field names"),
     (5, r"`outputs` must be a sequence of field names"),
