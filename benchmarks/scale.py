@@ -11,9 +11,14 @@
 * ``hosts``: N = 2048 trajectories (``--n``) in 1 process, then sharded over
   2 local processes joined by ``jax.distributed`` (gloo collectives, one host
   device each, as two hosts would be); prints both throughputs and the ratio.
+* ``chunks``: in one process, N = 1024 (one vmap), N = 16384 in chunks of
+  1024 (``chunk_size="auto"``) and N = 16384 as one vmap, final state only,
+  ``--rounds`` interleaved rounds (medians); prints each one's
+  trajectory-steps/s and the ratio of the chunked batch to N = 1024 (the
+  target: within 10 %). ``--fast-cpu-loops`` sets XLA's one-kernel loop first.
 * ``single``: one configuration (``--n``, ``--chunk C|auto|none``, ``--devices``).
 
-Run: ``python benchmarks/scale.py devices|hosts|huge|single [--n N] [--steps S] [--chunk C]``
+Run: ``python benchmarks/scale.py devices|hosts|huge|chunks|single [--n N] [--steps S] [--chunk C]``
 """
 
 from __future__ import annotations
@@ -71,9 +76,41 @@ def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeats: int
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def _chunks(steps: int, rounds: int, fast_cpu_loops: bool) -> None:
+    """N = 1024 against N = 16384 chunked and unchunked, interleaved; prints rows and the chunked ratio."""
+    import statistics
+
+    if fast_cpu_loops:
+        from jneedle import xla_flags
+
+        print(f"fast CPU loops: {xla_flags.use_fast_cpu_loops()}")
+    configs = {"N = 1024, one vmap": (1024, None), "N = 16384, chunks of 1024": (16384, "auto"),
+               "N = 16384, one vmap": (16384, None)}
+    times = {name: [] for name in configs}
+    first = {}
+    for round_ in range(rounds + 1):  # round 0 compiles
+        for name, (n, chunk) in configs.items():
+            row = _run(n, steps, 1, chunk, repeats=0 if round_ == 0 else 1, outputs=())
+            if round_ == 0:
+                first[name] = row["first_call_s"]
+            else:
+                times[name].append(row["run_s"])
+    rates = {}
+    for name, (n, chunk) in configs.items():
+        run = statistics.median(times[name])
+        rates[name] = n * steps / run
+        print(json.dumps({"config": name, "n": n, "chunk_size": chunk, "steps": steps, "first_call_s": first[name],
+                          "run_s": run, "runs_s": times[name], "trajectory_steps_per_s": rates[name]}), flush=True)
+    print(f"chunked 16384 / 1024, per trajectory-step: "
+          f"{rates['N = 16384, chunks of 1024'] / rates['N = 1024, one vmap']:.3f} (target >= 0.90); "
+          f"one vmap of 16384 / 1024: {rates['N = 16384, one vmap'] / rates['N = 1024, one vmap']:.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("devices", "hosts", "huge", "single", "host"))
+    parser.add_argument("what", choices=("devices", "hosts", "huge", "chunks", "single", "host"))
+    parser.add_argument("--rounds", type=int, default=5, help="chunks: interleaved rounds")
+    parser.add_argument("--fast-cpu-loops", action="store_true", help="chunks: XLA's one-kernel CPU loop")
     parser.add_argument("--n", type=int)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--chunk", default="auto", help="chunk size, 'auto' (default) or 'none' (one vmap)")
@@ -85,6 +122,9 @@ def main() -> None:
     args.chunk = None if args.chunk == "none" else args.chunk if args.chunk == "auto" else int(args.chunk)
     if args.what == "single":
         print(json.dumps(_run(args.n, args.steps, args.devices, args.chunk)))
+        return
+    if args.what == "chunks":
+        _chunks(args.steps, args.rounds, args.fast_cpu_loops)
         return
     if args.what == "devices":
         rows = []
