@@ -7,7 +7,13 @@ backpropagation off so the whole horizon is differentiated) for batches of
 peak resident memory (``resource.getrusage``) is its own; the gradients of
 the checkpointed and plain runs are compared.
 
-Run: ``python benchmarks/gradient.py [--batches 64,256] [--steps 14000] [--repeats 3]``
+``--profile`` instead traces one forward and one forward+backward run of
+batch ``--batches``' first entry (``jax.profiler``, XLA's default loop) and
+prints the kernels per step of each compiled loop and the costliest kernels in
+ns per trajectory-step (``kernels.py``'s counters), to show where the
+backward pass spends its time.
+
+Run: ``python benchmarks/gradient.py [--batches 64,256] [--steps 14000] [--repeats 3] [--profile]``
 """
 
 from __future__ import annotations
@@ -57,6 +63,42 @@ def single(batch: int, steps: int, checkpoint: bool, repeats: int, x64: bool, gr
     return result
 
 
+def profile(batch: int, steps: int, top: int = 12) -> None:
+    """Prints, for the forward and the forward+backward run, the loop's kernel counts and its costliest kernels."""
+    import glob
+    import gzip
+
+    import jax
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import kernels
+    from jneedle import scenarios, tuning
+
+    scenario = scenarios.helix()
+    scenario = type(scenario)(**{**{f: getattr(scenario, f) for f in scenario.__dataclass_fields__},
+                                 "num_steps": steps})
+    problem, params = tuning.problem_from_scenario(scenario, tune="both", batch=batch, truncate_gradient=0,
+                                                   checkpoint=True)
+    key = jax.random.key(0)
+    loss = lambda p: tuning.loss_and_metrics(p, key, problem)[0]  # noqa: E731
+    for name, function in (("forward", loss), ("forward+backward", jax.grad(loss))):
+        compiled = jax.jit(function).lower(params).compile()
+        jax.block_until_ready(compiled(params))
+        with tempfile.TemporaryDirectory() as folder:
+            with jax.profiler.trace(folder):
+                jax.block_until_ready(compiled(params))
+            with gzip.open(glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)[0]) as handle:
+                events = json.load(handle)["traceEvents"]
+        rows = kernels.kernel_times(events, compiled.as_text(), batch * steps, top=10_000)
+        counts = kernels.loop_profile(compiled.as_text())
+        print(f"{name}: {sum(row['ns_per_trajectory_step'] for row in rows):.0f} ns per trajectory-step in "
+              f"kernels; its largest loop body: {counts['fusions_per_step']} fusions, "
+              f"{counts['transcendentals_per_step']} transcendentals per step")
+        for row in rows[:top]:
+            print(f"  {row['ns_per_trajectory_step']:7.1f} ns/ts {row['calls']:6d} calls {row['operations']:4d} ops "
+                  f"{row['kernel']} ({row['shape']})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", default="64,256")
@@ -65,7 +107,16 @@ def main() -> None:
     parser.add_argument("--x64", action="store_true")
     parser.add_argument("--single", nargs=3, metavar=("BATCH", "CHECKPOINT", "GRAD_FILE"), help=argparse.SUPPRESS)
     parser.add_argument("--json", help="also write the figures to this file")
+    parser.add_argument("--profile", action="store_true", help="trace forward and forward+backward instead")
     args = parser.parse_args()
+    if args.profile:
+        jax_x64 = args.x64
+        if jax_x64:
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+        profile(int(args.batches.split(",")[0]), args.steps)
+        return
     if args.single:
         batch, checkpoint, grad_file = int(args.single[0]), args.single[1] == "1", args.single[2]
         print(json.dumps(single(batch, args.steps, checkpoint, args.repeats, args.x64, grad_file)))

@@ -76,7 +76,7 @@ def _run(n: int, steps: int, devices: int, chunk: int | str | None, repeats: int
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def _chunks(steps: int, rounds: int, fast_cpu_loops: bool) -> None:
+def _chunks(steps: int, rounds: int, fast_cpu_loops: bool, json_file: str | None = None) -> None:
     """N = 1024 against N = 16384 chunked and unchunked, interleaved; prints rows and the chunked ratio."""
     import statistics
 
@@ -95,22 +95,28 @@ def _chunks(steps: int, rounds: int, fast_cpu_loops: bool) -> None:
                 first[name] = row["first_call_s"]
             else:
                 times[name].append(row["run_s"])
-    rates = {}
+    rates, rows = {}, []
     for name, (n, chunk) in configs.items():
         run = statistics.median(times[name])
         rates[name] = n * steps / run
-        print(json.dumps({"config": name, "n": n, "chunk_size": chunk, "steps": steps, "first_call_s": first[name],
-                          "run_s": run, "runs_s": times[name], "trajectory_steps_per_s": rates[name]}), flush=True)
-    print(f"chunked 16384 / 1024, per trajectory-step: "
-          f"{rates['N = 16384, chunks of 1024'] / rates['N = 1024, one vmap']:.3f} (target >= 0.90); "
+        rows.append({"config": name, "n": n, "chunk_size": chunk, "steps": steps, "first_call_s": first[name],
+                     "run_s": run, "runs_s": times[name], "trajectory_steps_per_s": rates[name]})
+        print(json.dumps(rows[-1]), flush=True)
+    chunked = rates["N = 16384, chunks of 1024"] / rates["N = 1024, one vmap"]
+    print(f"chunked 16384 / 1024, per trajectory-step: {chunked:.3f} (target >= 0.90); "
           f"one vmap of 16384 / 1024: {rates['N = 16384, one vmap'] / rates['N = 1024, one vmap']:.3f}")
+    if json_file:
+        with open(json_file, "w") as handle:
+            json.dump({"fast_cpu_loops": fast_cpu_loops, "rows": rows, "chunked_over_1024": chunked}, handle, indent=2)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=("devices", "hosts", "huge", "chunks", "single", "host"))
     parser.add_argument("--rounds", type=int, default=5, help="chunks: interleaved rounds")
+    parser.add_argument("--repeats", type=int, default=3, help="single, devices: timed calls after the first (median)")
     parser.add_argument("--fast-cpu-loops", action="store_true", help="chunks: XLA's one-kernel CPU loop")
+    parser.add_argument("--json", help="chunks: also write the figures to this file")
     parser.add_argument("--n", type=int)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--chunk", default="auto", help="chunk size, 'auto' (default) or 'none' (one vmap)")
@@ -121,17 +127,17 @@ def main() -> None:
     args = parser.parse_args()
     args.chunk = None if args.chunk == "none" else args.chunk if args.chunk == "auto" else int(args.chunk)
     if args.what == "single":
-        print(json.dumps(_run(args.n, args.steps, args.devices, args.chunk)))
+        print(json.dumps(_run(args.n, args.steps, args.devices, args.chunk, repeats=args.repeats)))
         return
     if args.what == "chunks":
-        _chunks(args.steps, args.rounds, args.fast_cpu_loops)
+        _chunks(args.steps, args.rounds, args.fast_cpu_loops, args.json)
         return
     if args.what == "devices":
         rows = []
         for count in (1, 2):
             env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}")
             command = [sys.executable, __file__, "single", "--n", str(args.n or 16384), "--steps", str(args.steps),
-                       "--devices", str(count), "--chunk", str(args.chunk).lower()]
+                       "--devices", str(count), "--chunk", str(args.chunk).lower(), "--repeats", str(args.repeats)]
             done = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
             rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
             print(json.dumps(rows[-1]), flush=True)

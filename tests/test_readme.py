@@ -2,6 +2,7 @@
 README stays short enough to be read first."""
 
 import glob
+import json
 import os
 import re
 
@@ -98,3 +99,39 @@ def test_the_readme_is_short():
     with open(README, encoding="utf-8") as handle:
         count = len(handle.read().splitlines())
     assert count <= README_MAX_LINES, f"README.md has {count} lines (at most {README_MAX_LINES}): move detail to docs/"
+
+
+def _performance_table():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("performance_table",
+                                                  os.path.join(ROOT, "benchmarks", "performance_table.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_readme_performance_table_is_the_benchmarks_output():
+    """Every figure of the README's speed table is one `benchmarks/performance_table.py` stored, rendered as is."""
+    table = _performance_table()
+    stored = table.newest()
+    assert stored is not None, "no benchmarks/results/performance-*.json: run benchmarks/performance_table.py"
+    with open(stored) as handle:
+        results = json.load(handle)
+    expected = table.render(results, os.path.relpath(stored, ROOT))
+    with open(README, encoding="utf-8") as handle:
+        text = handle.read()
+    assert expected in text, ("README.md's performance table is not the rendering of "
+                              f"{os.path.relpath(stored, ROOT)}: run `python benchmarks/performance_table.py "
+                              f"--render {os.path.relpath(stored, ROOT)}`")
+    assert table.replace_block(text, expected) == text  # one block, between the markers
+
+
+def test_the_performance_table_says_when_a_target_is_missed():
+    table = _performance_table()
+    with open(table.newest()) as handle:
+        results = json.load(handle)
+    results["gradient"][0] = dict(results["gradient"][0], forward_s=1.0, forward_backward_s=2.5)
+    assert "| 2.5 (1.00 s forward) | <= 3 | met |" in table.render(results, "x.json")
+    results["gradient"][0] = dict(results["gradient"][0], forward_backward_s=3.5)
+    assert "| 3.5 (1.00 s forward) | <= 3 | **not met** |" in table.render(results, "x.json")
