@@ -4,7 +4,8 @@ Runs the benchmarks that measure the issue's targets, each in processes of its o
 
 * ``kernels.py``: one helix trajectory of 14,000 steps (all rows, the metrics'
   rows, the final state only) and an N = 1024 batch against the lean-step
-  floor, with XLA's defaults and with the one-kernel CPU loop;
+  floor, with XLA's defaults and with the one-kernel CPU loop, and the
+  batch's kernel-by-kernel profile (stored, not in the table);
 * ``scale.py chunks``: N = 16384 in chunks of 1024 against N = 1024, per step;
 * ``scale.py devices``: 2 forced host devices against 1;
 * ``gradient.py``: the tuning loss of 64 and 256 needles over 14,000 steps,
@@ -51,7 +52,7 @@ def collect(repeats: int = 5) -> dict:
     results = {"machine": _machine(), "command": "python benchmarks/performance_table.py"}
     with tempfile.TemporaryDirectory() as folder:
         kernels = os.path.join(folder, "kernels.json")
-        _python(os.path.join(HERE, "kernels.py"), "--repeats", str(repeats), "--json", kernels)
+        _python(os.path.join(HERE, "kernels.py"), "--repeats", str(repeats), "--profile", "--json", kernels)
         with open(kernels) as handle:
             results["kernels"] = json.load(handle)["results"]
         chunks = os.path.join(folder, "chunks.json")
