@@ -218,7 +218,7 @@ def child(args) -> dict:
     variants = {"all rows": dict(), "metric rows": dict(outputs=metrics.METRIC_OUTPUTS),
                 "final only": dict(outputs=(), save_every=steps)}
     result = {"config": args.config, "use_fast_cpu_loops": outcome, "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
-              "steps": steps, "single": {}, "profile": {}}
+              "steps": steps, "dtype": jnp.dtype(dtype).name, "single": {}, "profile": {}}
 
     # Compiled-program counts (the same HLO with or without the option: it changes code generation).
     f32 = lambda x: jnp.asarray(x, dtype)  # noqa: E731

@@ -81,11 +81,13 @@ def render(results: dict, file: str) -> str:
     batch = fast["batch"]["final only"]
     floor = fast["batch"]["lean-step floor"]["trajectory_steps_per_s"]
     chunked = results["chunks"]["chunked_over_1024"]
-    one, two = (row["trajectory_steps_per_s"] for row in results["devices"])
-    gradient = {row["batch"]: row for row in results["gradient"]}
-    small, large = gradient[64], gradient[256]
+    chunk_rows = {row["chunk_size"]: row for row in results["chunks"]["rows"] if row["n"] > 1024}
+    devices = {row["devices"]: row for row in results["devices"]}
+    one, two = devices[1]["trajectory_steps_per_s"], devices[2]["trajectory_steps_per_s"]
+    gradient = sorted(results["gradient"], key=lambda row: row["batch"])
+    small, large = gradient[0], gradient[-1]
     ratio = small["forward_backward_s"] / small["forward_s"]
-    compile_s = max(row["forward_backward_compile_s"] for row in results["gradient"])
+    compile_s = small["forward_backward_compile_s"]
 
     def single(name):
         return (f"{1e3 * fast['single'][name]['run_s']:.1f} ms (XLA's default loop: "
@@ -104,17 +106,19 @@ def render(results: dict, file: str) -> str:
          f"trajectory-steps/s = {batch['trajectory_steps_per_s'] / floor:.2f} of the lean-step floor "
          f"({floor / 1e6:.0f} M)", ">= 6 M and >= 0.5 of the floor",
          batch["trajectory_steps_per_s"] >= 6e6 and batch["trajectory_steps_per_s"] >= 0.5 * floor),
-        ("N = 16384 in chunks of 1024, per step, against N = 1024", f"{chunked:.2f}", ">= 0.90", chunked >= 0.9),
-        ("2 host devices against 1 (N = 16384)", f"{two / one:.2f}x", ">= 1.8x", two / one >= 1.8),
+        (f"N = {chunk_rows['auto']['n']} in chunks of 1024, per step, against N = 1024", f"{chunked:.2f}",
+         ">= 0.90", chunked >= 0.9),
+        (f"2 host devices against 1 (N = {devices[1]['n']}; the 1-device run chunked, the sharded one not)",
+         f"{two / one:.2f}x", ">= 1.8x", two / one >= 1.8),
         (f"tuning loss, {small['batch']} x {small['steps']:,} steps: forward+backward / forward",
          f"{ratio:.1f} ({small['forward_s']:.2f} s forward)", "<= 3", ratio <= 3),
-        ("compiling that gradient", f"{compile_s:.1f} s", "<= 10 s", compile_s <= 10),
+        (f"compiling that gradient ({small['batch']} needles)", f"{compile_s:.1f} s", "<= 10 s", compile_s <= 10),
         (f"peak memory, {large['batch']} x {large['steps']:,}-step gradient (whole process)",
          f"{large['peak_rss_mb'] / 1024:.2f} GB", "<= 1.5 GB", large["peak_rss_mb"] <= 1.5 * 1024),
     ]
     machine = results["machine"]
     lines = [BEGIN.format(file=file),
-             f"Helix scenario, float32, {machine['nproc']}-core {machine['cpu']}, {machine['date']} "
+             f"Helix scenario, {fast.get('dtype', 'float32')}, {machine['nproc']}-core {machine['cpu']}, {machine['date']} "
              f"(`{results['command']}`; the one-kernel loop is `jneedle.use_fast_cpu_loops()`; profiles: "
              f"[benchmarks/README.md](benchmarks/README.md)):",
              "",
@@ -132,7 +136,9 @@ def newest() -> str | None:
 
 
 def replace_block(text: str, block: str) -> str:
-    """``text`` with its generated block (between the markers) replaced by ``block``."""
+    """``text`` with its generated block (between the markers) replaced by ``block``; exactly one block."""
+    if text.count(BEGIN.split("{file}")[0]) != 1 or text.count(END) != 1:
+        raise ValueError("README.md must hold exactly one generated performance table (one pair of markers)")
     start = text.index(BEGIN.split("{file}")[0])
     end = text.index(END) + len(END)
     return text[:start] + block + text[end:]

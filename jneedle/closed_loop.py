@@ -90,7 +90,7 @@ OUTPUTS = ("time", "state", "state_estimate", "omega", "omega_raw", "u", "s", "d
 #: (one value per trajectory); ``simulate(outputs=...)`` picks among them like rows.
 TOTALS = ("rotation", "saturated_steps", "active_steps")
 
-#: ``|omega| >= limit (1 - this)`` counts as saturated (as :func:`jneedle.metrics.saturated_fraction`).
+#: ``|omega| >= limit (1 - this)`` counts as saturated (the tolerance of :func:`jneedle.metrics.saturated_fraction`).
 SATURATION_TOLERANCE = 1e-6
 
 
@@ -128,10 +128,12 @@ class Trajectory:
             the path tangent; the law is singular where it reaches 0.
         active: ``(N + 1,)`` bool, True for rows reached before the trajectory stopped.
         rotation: ``()`` total rotation ``sum |omega| dt`` over the periods applied (rad; Kahan-summed).
-        saturated_steps: ``()`` int, periods applied with ``|omega|`` at the controller's limit
-            (``>= limit (1 - 1e-6)``, the drilling limit included).
-        active_steps: ``()`` int, periods applied (the needle advanced); the saturated
-            share is ``saturated_steps / active_steps``.
+        saturated_steps: ``()`` int, periods applied with a nonzero ``|omega|`` at the limit the
+            controller's command had in force (``>= limit (1 - 1e-6)``, the drilling limit included;
+            0 for a command without a limit). Not :func:`jneedle.metrics.saturated_fraction`, which
+            compares the saved rows with ``omega_max`` and counts the row the needle stopped in.
+        active_steps: ``()`` int, periods applied (the needle advanced; the period it stopped in is
+            not); the saturated share is ``saturated_steps / active_steps``.
     """
 
     status: jax.Array
@@ -162,7 +164,8 @@ class Trajectory:
         """Returns ``self``; raises if a field that ``owner`` reads was not saved (``simulate(outputs=...)``)."""
         missing = [name for name in fields if getattr(self, name) is None]
         if missing:
-            raise ValueError(f"{owner}: needs the trajectory's {', '.join(repr(name) for name in missing)} rows, "
+            kind = "totals" if set(missing) <= set(TOTALS) else "rows"
+            raise ValueError(f"{owner}: needs the trajectory's {', '.join(repr(name) for name in missing)} {kind}, "
                              f"which this rollout did not save; simulate with `outputs` including them "
                              f"(or outputs=None, every field).")
         return self
@@ -266,9 +269,12 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
             rotation, compensation, saturated, applied = sums
             magnitude = jnp.where(frozen, 0.0, jnp.abs(omega))
             rotation, compensation = compensated_add(rotation, compensation, magnitude * dt)
-            at_limit = ~frozen & (magnitude >= command.limit * (1 - SATURATION_TOLERANCE))
-            sums = (rotation, compensation, saturated + at_limit.astype(jnp.int32),
-                    applied + (~frozen).astype(jnp.int32))
+            if "saturated_steps" in totals and command.limit is not None:
+                # At the limit in force (the drilling limit included); a zero command never is,
+                # even under a zero limit. A command without a limit is never saturated.
+                at_limit = ~frozen & (magnitude > 0) & (magnitude >= command.limit * (1 - SATURATION_TOLERANCE))
+                saturated = saturated + at_limit.astype(jnp.int32)
+            sums = (rotation, compensation, saturated, applied + (~frozen).astype(jnp.int32))
         carry = (keep(plant_state, plant_next), keep(sensor_state, sensor_next),
                  keep(estimator_state, estimator_next), keep(memory, memory_next),
                  omega if hold_command else last_omega,

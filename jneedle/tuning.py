@@ -70,7 +70,7 @@ from jneedle import evaluation as _evaluation
 from jneedle import metrics as _metrics
 from jneedle._pytree import pytree_dataclass, static_field
 from jneedle.checkpoints import TuningState
-from jneedle.closed_loop import Trajectory, _check_start, simulate, simulate_batch
+from jneedle.closed_loop import OUTPUTS, Trajectory, _check_start, simulate, simulate_batch
 from jneedle.estimators import Pathwise
 from jneedle.objectives import LOSS_OUTPUTS, LossWeights, loss_terms, weighted_terms
 from jneedle.paths import Bezier, Path
@@ -729,7 +729,10 @@ def _objective_batch(problem: TuningProblem, path: Path, controller: Any, condit
         result["metrics"] = jax.vmap(lambda t: _metrics.tracking_metrics(
             path, t, target=scenario.target, obstacles=scenario.obstacles, omega_max=scenario.omega_max))(trajectories)
     if keep_every:
-        result["trajectories"] = jax.tree.map(lambda x: x[:, ::keep_every] if x.ndim >= 2 else x, trajectories)
+        # Thin the rows only: the per-needle fields (status, last state, totals) stay whole.
+        result["trajectories"] = dataclasses.replace(trajectories, **{
+            name: getattr(trajectories, name)[:, ::keep_every] for name in OUTPUTS
+            if getattr(trajectories, name) is not None})
     return result
 
 

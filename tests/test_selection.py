@@ -207,3 +207,14 @@ def test_a_non_finite_gradient_skips_its_step_instead_of_poisoning_adam():
     updates, state = optimizer.update(good, state, params)
     assert all(np.all(np.isfinite(u)) and float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(updates))
     assert int(state.total_notfinite) == 1
+
+
+def test_evaluate_thins_the_rows_it_keeps_and_nothing_else():
+    """keep_every thins the row fields only: the final state, the status and the totals stay whole."""
+    problem, _ = tuning.problem_from_scenario(_short_two_obstacles(), batch=2)
+    _, kept = tuning.evaluate(problem, tuning.untuned_setup(problem), jax.random.key(2), 3, keep_every=5)
+    _, every = tuning.evaluate(problem, tuning.untuned_setup(problem), jax.random.key(2), 3, keep_every=1)
+    assert kept.last_state.shape == (3, 5) and kept.status.shape == (3,) and kept.rotation.shape == (3,)
+    np.testing.assert_array_equal(kept.state, every.state[:, ::5])
+    np.testing.assert_array_equal(kept.last_state, every.last_state)
+    np.testing.assert_array_equal(kept.final_state, every.state[:, -1])

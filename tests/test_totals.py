@@ -52,6 +52,9 @@ def test_totals_are_the_sums_over_the_rows_and_save_every_does_not_change_them()
     strided = jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=STEPS, outputs=("rotation",), save_every=7)
     np.testing.assert_array_equal(strided.rotation, full.rotation)
     assert strided.saturated_steps is None and strided.active_steps is None
+    counts = jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=STEPS, outputs=jneedle.TOTALS, save_every=7)
+    for name in jneedle.TOTALS:  # 7 does not divide 800: the padded no-op steps count nothing
+        np.testing.assert_array_equal(getattr(counts, name), getattr(full, name), err_msg=name)
 
 
 def test_a_needle_that_stops_early_counts_only_the_periods_it_advanced():
@@ -95,6 +98,62 @@ def test_every_controller_plant_and_a_held_command_behind_imaging(controller):
     lean = jneedle.simulate_batch(HELIX, q0, controller, outputs=jneedle.TOTALS, save_every=300, **options)
     for name in jneedle.TOTALS:
         np.testing.assert_array_equal(getattr(lean, name), getattr(full, name), err_msg=name)
+
+
+def test_saturation_is_judged_against_the_limit_in_force_and_a_zero_command_never_counts():
+    """With the drilling limit the command's limit shrinks near the path; a limit of 0 saturates nothing."""
+    drilling = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, drill_radius=1.0, drill_omega_max=2.0)
+    full = jneedle.simulate(HELIX, Q0, drilling, kappa=0.002, num_steps=300)
+    plain = jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=300)
+    # Near the path |omega| reaches the ramped limit, below omega_max: the loop counts it, the row metric does not.
+    assert int(full.saturated_steps) > 0
+    assert float(jneedle.metrics.saturated_fraction(full, 10.0)) < float(full.saturated_steps) / 300
+    assert int(full.saturated_steps) != int(plain.saturated_steps)
+    # A limit ramping from 0 on the path: every command is clipped to its tiny limit, and exactly the
+    # periods with a nonzero command count (a zero command never does, whatever the limit).
+    crawling = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, drill_radius=1e3, drill_omega_max=0.0)
+    tiny = jneedle.simulate(HELIX, Q0, crawling, kappa=0.002, num_steps=300)
+    omega = np.abs(np.asarray(tiny.omega))
+    assert 0 < np.max(omega) < 0.1
+    assert int(tiny.saturated_steps) == np.sum(omega[:300] > 0)
+
+
+def test_a_command_without_a_limit_is_never_saturated_and_the_default_run_still_works():
+    import dataclasses
+
+    from jneedle import control
+
+    @jneedle._pytree.pytree_dataclass
+    class Unlimited:
+        kappa_hat: float = 0.0022
+
+        def check(self):
+            return self
+
+        def init(self):
+            return ()
+
+        def command(self, path, q_hat, u, v, memory, *, dt):
+            chained = control.chained_form(path, q_hat, u, kappa_hat=self.kappa_hat, v=v)
+            omega = jnp.where(chained.z3 > 0, 3.0, -3.0)
+            return control.FLCommand(omega=omega, omega_raw=omega, u2=jnp.zeros_like(omega), limit=None,
+                                     chained=chained), memory
+
+    del dataclasses
+    run = jneedle.simulate(HELIX, Q0, Unlimited(), kappa=0.002, num_steps=100)  # every output, by default
+    assert int(run.saturated_steps) == 0 and int(run.active_steps) == 100
+    np.testing.assert_allclose(float(run.rotation), 3.0 * 100 * DT, rtol=1e-12)
+
+
+def test_chunked_and_sharded_batches_give_the_same_totals():
+    q0 = jnp.stack([Q0, Q0.at[1].set(-0.4), Q0.at[2].set(0.5), Q0.at[1].set(0.2)])
+    options = dict(kappa=jnp.array([0.002, 0.0021, 0.0019, 0.002]), num_steps=200, outputs=jneedle.TOTALS,
+                   save_every=200)
+    whole = jneedle.simulate_batch(HELIX, q0, FL, chunk_size=None, **options)
+    for variant in (dict(chunk_size=3), dict(devices=jax.devices()[:1])):
+        part = jneedle.simulate_batch(HELIX, q0, FL, **variant, **options)
+        for name in jneedle.TOTALS:
+            np.testing.assert_array_equal(getattr(part, name), getattr(whole, name), err_msg=f"{variant} {name}")
 
 
 def test_float32_totals_and_their_dtypes():
