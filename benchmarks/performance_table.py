@@ -108,7 +108,7 @@ def render(results: dict, file: str) -> str:
          batch["trajectory_steps_per_s"] >= 6e6 and batch["trajectory_steps_per_s"] >= 0.5 * floor),
         (f"N = {chunk_rows['auto']['n']} in chunks of 1024, per step, against N = 1024", f"{chunked:.2f}",
          ">= 0.90", chunked >= 0.9),
-        (f"2 host devices against 1 (N = {devices[1]['n']}; the 1-device run chunked, the sharded one not)",
+        (f"2 host devices against 1 (N = {devices[1]['n']}, chunks of 1024 per device)",
          f"{two / one:.2f}x", ">= 1.8x", two / one >= 1.8),
         (f"tuning loss, {small['batch']} x {small['steps']:,} steps: forward+backward / forward",
          f"{ratio:.1f} ({small['forward_s']:.2f} s forward)", "<= 3", ratio <= 3),

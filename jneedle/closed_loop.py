@@ -356,22 +356,37 @@ _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "tr
 
 
 @functools.partial(jax.jit, static_argnames=("in_axes", "num_steps", "checkpoint", "truncate", "save_every",
-                                             "chunk_size", "outputs"))
+                                             "chunk_size", "outputs", "mesh"))
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key, plant,
                    sensor, estimator, *, in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None,
-                   outputs=OUTPUTS):
+                   outputs=OUTPUTS, mesh=None):
     batched, merge = _split_batched((q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key,
                                      plant, sensor, estimator), in_axes)
+    # The leaves shared by every needle (the path included), passed explicitly so a shard_map replicates them.
+    shared, rebuild = jax.tree.flatten((path, merge([None] * len(batched))), is_leaf=lambda x: x is None)
 
-    def single(batched_leaves):
-        return _rollout(path, *merge(batched_leaves), num_steps=num_steps, checkpoint=checkpoint, truncate=truncate,
+    def single(batched_leaves, shared_leaves):
+        path, arguments = jax.tree.unflatten(rebuild, shared_leaves)
+        arguments = _split_batched(arguments, in_axes)[1](batched_leaves)
+        return _rollout(path, *arguments, num_steps=num_steps, checkpoint=checkpoint, truncate=truncate,
                         save_every=save_every, outputs=outputs)
 
-    if chunk_size is None:
-        return jax.vmap(single)(batched)
-    # A loop over chunks of `chunk_size` vmapped trajectories: the working
-    # memory of one chunk, whatever the batch.
-    return jax.lax.map(single, batched, batch_size=chunk_size)
+    def run(batched_leaves, shared_leaves):
+        if chunk_size is None:
+            return jax.vmap(single, in_axes=(0, None))(batched_leaves, shared_leaves)
+        # A loop over chunks of `chunk_size` vmapped trajectories: the working
+        # memory of one chunk, whatever the batch.
+        return jax.lax.map(lambda leaves: single(leaves, shared_leaves), batched_leaves, batch_size=chunk_size)
+
+    if mesh is None or chunk_size is None:
+        return run(batched, shared)
+    # Sharded and chunked: each device loops over chunks of its own shard.
+    from jax.sharding import PartitionSpec
+
+    # No collectives inside (each needle is independent), so the replication check is not needed: the
+    # loop's constant initial flags would otherwise have to be marked as varying over the batch axis.
+    return jax.shard_map(run, mesh=mesh, in_specs=(PartitionSpec("batch"), PartitionSpec()),
+                         out_specs=PartitionSpec("batch"), check_vma=False)(batched, shared)
 
 
 def _split_batched(arguments: Any, in_axes: Any) -> tuple[list, Any]:
@@ -771,10 +786,12 @@ def simulate_batch(
             trajectories (``jax.lax.map(..., batch_size=chunk_size)``): working
             memory of one chunk whatever the batch size; with ``save_every`` this
             bounds the memory of millions of trajectories. ``"auto"`` (default):
-            chunks of :data:`AUTO_CHUNK_SIZE` for larger batches on CPU, unsharded
-            (there a vmapped batch much larger than that leaves the cache and runs
-            at half the rate), else one vmap; ``None``: always one vmap. Chunked
-            and vmapped runs give the same numbers.
+            chunks of :data:`AUTO_CHUNK_SIZE` on CPU where a device's share of
+            the batch is larger (there a vmapped batch much larger than that
+            leaves the cache and runs at half the rate), else one vmap; ``None``:
+            always one vmap. Sharded over ``devices``, each device loops over
+            chunks of its own shard (``jax.shard_map``). Chunked and vmapped runs
+            give the same numbers.
 
     Returns:
         :class:`Trajectory` whose arrays have a leading axis B.
@@ -823,21 +840,24 @@ def simulate_batch(
     if chunk_size == "auto":
         on_cpu = jax.default_backend() == "cpu" if devices is None else all(
             device.platform == "cpu" for device in devices)
-        sharded_run = devices is not None and len(list(devices)) > 1
-        chunk_size = AUTO_CHUNK_SIZE if on_cpu and not sharded_run and batch > AUTO_CHUNK_SIZE else None
+        # Per device: a sharded batch is chunked within each device's shard.
+        share = -(-batch // len(list(devices))) if devices is not None else batch
+        chunk_size = AUTO_CHUNK_SIZE if on_cpu and share > AUTO_CHUNK_SIZE else None
     if chunk_size is not None and not _validate.is_count(chunk_size, 1):
         raise ValueError(f"simulate_batch: `chunk_size` must be an int >= 1, None or \"auto\", got {chunk_size!r}.")
     arguments = (q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key, plant, sensor, estimator)
     sharded = devices is not None and len(list(devices)) > 1
+    mesh = None
     if sharded:
         # Only the batched leaves are split over the devices; the rest is replicated.
         batched, merge = _split_batched(arguments, in_axes)
-        arguments = merge(shard_batch(batched, devices, batch)[0])
+        placed, mesh = shard_batch(batched, devices, batch)
+        arguments = merge(placed)
     trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
                                   checkpoint=bool(checkpoint),
                                   truncate=_check_truncate(truncate_gradient, "simulate_batch"),
                                   save_every=_check_save_every(save_every, "simulate_batch"), chunk_size=chunk_size,
-                                  outputs=_check_outputs(outputs, "simulate_batch"))
+                                  outputs=_check_outputs(outputs, "simulate_batch"), mesh=mesh)
     if sharded:
         trajectories = jax.tree.map(lambda x: x[:batch], trajectories)
     return trajectories

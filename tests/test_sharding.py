@@ -33,6 +33,14 @@ _PROGRAM = textwrap.dedent("""
     # Really split over the devices: each holds 3 of the 12 rows.
     assert len(sharded.state.sharding.device_set) == 4
     assert {shard.data.shape[0] for shard in sharded.state.addressable_shards} == {3}, sharded.state.sharding
+    # Sharded and chunked (each device loops over chunks of its own 3 rows: 2, then the remainder of 1).
+    # Vectors of another width round the last bits differently: the raw FL quotient near its singular
+    # points (|omega_raw| ~ 1e5) shows it at 3e-12 relative.
+    chunked = jneedle.simulate_batch(scenario.path, q0, controller, devices=jax.devices(), chunk_size=2, **common)
+    for name in plain.__dataclass_fields__:
+        a, b = np.asarray(getattr(plain, name)), np.asarray(getattr(chunked, name))
+        np.testing.assert_allclose(b.astype(float), a.astype(float), rtol=1e-10, atol=1e-12, err_msg=name)
+    assert {shard.data.shape[0] for shard in chunked.state.addressable_shards} == {3}, chunked.state.sharding
 
     short = dataclasses.replace(scenario, num_steps=200)
     problem, params = tuning.problem_from_scenario(short, batch=6, truncate_gradient=0)
