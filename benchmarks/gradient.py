@@ -29,11 +29,9 @@ import tempfile
 import time
 
 
-def single(batch: int, steps: int, checkpoint: bool, repeats: int, x64: bool, grad_file: str) -> dict:
+def _loss(batch: int, steps: int, checkpoint: bool):
+    """``(loss(params), params)``: the tuning loss of ``batch`` needles on the helix over ``steps`` steps, untruncated."""
     import jax
-
-    jax.config.update("jax_enable_x64", x64)
-    import numpy as np
 
     from jneedle import scenarios, tuning
 
@@ -43,8 +41,18 @@ def single(batch: int, steps: int, checkpoint: bool, repeats: int, x64: bool, gr
     problem, params = tuning.problem_from_scenario(scenario, tune="both", batch=batch, truncate_gradient=0,
                                                    checkpoint=checkpoint)
     key = jax.random.key(0)
-    forward = jax.jit(lambda p: tuning.loss_and_metrics(p, key, problem)[0])
-    backward = jax.jit(jax.grad(lambda p: tuning.loss_and_metrics(p, key, problem)[0]))
+    return (lambda p: tuning.loss_and_metrics(p, key, problem)[0]), params
+
+
+def single(batch: int, steps: int, checkpoint: bool, repeats: int, x64: bool, grad_file: str) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", x64)
+    import numpy as np
+
+    loss, params = _loss(batch, steps, checkpoint)
+    forward = jax.jit(loss)
+    backward = jax.jit(jax.grad(loss))
     result = {"batch": batch, "steps": steps, "checkpoint": checkpoint}
     for name, function in (("forward", forward), ("forward_backward", backward)):
         start = time.perf_counter()
@@ -72,15 +80,8 @@ def profile(batch: int, steps: int, top: int = 12) -> None:
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import kernels
-    from jneedle import scenarios, tuning
 
-    scenario = scenarios.helix()
-    scenario = type(scenario)(**{**{f: getattr(scenario, f) for f in scenario.__dataclass_fields__},
-                                 "num_steps": steps})
-    problem, params = tuning.problem_from_scenario(scenario, tune="both", batch=batch, truncate_gradient=0,
-                                                   checkpoint=True)
-    key = jax.random.key(0)
-    loss = lambda p: tuning.loss_and_metrics(p, key, problem)[0]  # noqa: E731
+    loss, params = _loss(batch, steps, checkpoint=True)
     for name, function in (("forward", loss), ("forward+backward", jax.grad(loss))):
         compiled = jax.jit(function).lower(params).compile()
         jax.block_until_ready(compiled(params))
