@@ -1,17 +1,11 @@
 """Test configuration: float64 everywhere, enabled before JAX computes anything."""
 
 import os
-import tempfile
 
-# One compilation cache for the session, shared with the scripts the tests run
-# in subprocesses (they inherit the environment): a script that compiles what
-# an earlier test compiled loads it instead. Fresh per session, so CI starts cold.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="jneedle-jax-cache-"))
-# Every program, not only those that took >= 1 s (JAX's default): a script run
-# in a subprocess recompiles its hundreds of small programs (eager operations,
-# the closures jitted per call), and so do the two xdist workers. Measured on
-# test_io.py + test_cli_reliability.py: 104 s of CPU with the default, 58 s.
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# No persistent compilation cache: with every program cached (min compile time 0) XLA's
+# executable serialization segfaulted an xdist worker in 3 of 4 clean-clone runs on
+# 2026-12-16 (compilation_cache.put_executable_and_time, tests/test_reference_rollouts.py).
+# A developer may still set JAX_COMPILATION_CACHE_DIR for local runs.
 
 import jax  # noqa: E402
 
