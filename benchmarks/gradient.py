@@ -73,9 +73,6 @@ def single(batch: int, steps: int, checkpoint: bool, repeats: int, x64: bool, gr
 
 def profile(batch: int, steps: int, top: int = 12) -> None:
     """Prints, for the forward and the forward+backward run, the loop's kernel counts and its costliest kernels."""
-    import glob
-    import gzip
-
     import jax
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -85,17 +82,13 @@ def profile(batch: int, steps: int, top: int = 12) -> None:
     for name, function in (("forward", loss), ("forward+backward", jax.grad(loss))):
         compiled = jax.jit(function).lower(params).compile()
         jax.block_until_ready(compiled(params))
-        with tempfile.TemporaryDirectory() as folder:
-            with jax.profiler.trace(folder):
-                jax.block_until_ready(compiled(params))
-            with gzip.open(glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)[0]) as handle:
-                events = json.load(handle)["traceEvents"]
-        rows = kernels.kernel_times(events, compiled.as_text(), batch * steps, top=10_000)
+        profile = kernels.profile_run(jax, lambda: jax.block_until_ready(compiled(params)), compiled.as_text(),
+                                      batch * steps, top=top)
         counts = kernels.loop_profile(compiled.as_text())
-        print(f"{name}: {sum(row['ns_per_trajectory_step'] for row in rows):.0f} ns per trajectory-step in "
+        print(f"{name}: {profile['total_ns_per_trajectory_step']:.0f} ns per trajectory-step in "
               f"kernels; its largest loop body: {counts['fusions_per_step']} fusions, "
               f"{counts['transcendentals_per_step']} transcendentals per step")
-        for row in rows[:top]:
+        for row in profile["kernels"]:
             print(f"  {row['ns_per_trajectory_step']:7.1f} ns/ts {row['calls']:6d} calls {row['operations']:4d} ops "
                   f"{row['kernel']} ({row['shape']})")
 

@@ -160,8 +160,8 @@ def kernel_times(trace_events: list[dict], hlo_text: str, trajectory_steps: int,
     return rows
 
 
-def _profile_batch(jax, run_batch, lowered_text, trajectory_steps) -> dict:
-    """Traces one run of ``run_batch`` and returns :func:`kernel_times` and the total kernel time."""
+def profile_run(jax, run_batch, lowered_text, trajectory_steps, top: int = 15) -> dict:
+    """Traces one run of ``run_batch``: its ``top`` costliest :func:`kernel_times` and the total kernel time."""
     import glob
     import gzip
     import tempfile
@@ -173,7 +173,7 @@ def _profile_batch(jax, run_batch, lowered_text, trajectory_steps) -> dict:
         with gzip.open(trace[0]) as handle:
             events = json.load(handle)["traceEvents"]
     everything = kernel_times(events, lowered_text, trajectory_steps, top=10_000)
-    return {"kernels": everything[:15],
+    return {"kernels": everything[:top],
             "total_ns_per_trajectory_step": sum(row["ns_per_trajectory_step"] for row in everything)}
 
 
@@ -274,7 +274,7 @@ def child(args) -> dict:
             scenario.path, starts, controller, num_steps=batch_steps, outputs=(), save_every=batch_steps, **options))
         compiled = batch_jit.lower(starts).compile()
         jax.block_until_ready(compiled(starts))
-        result["batch_profile"] = _profile_batch(jax, lambda: jax.block_until_ready(compiled(starts)),
+        result["batch_profile"] = profile_run(jax, lambda: jax.block_until_ready(compiled(starts)),
                                                  compiled.as_text(), n * batch_steps)
     return result
 

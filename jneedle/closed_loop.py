@@ -90,6 +90,9 @@ OUTPUTS = ("time", "state", "state_estimate", "omega", "omega_raw", "u", "s", "d
 #: (one value per trajectory); ``simulate(outputs=...)`` picks among them like rows.
 TOTALS = ("rotation", "saturated_steps", "active_steps")
 
+#: Every name ``outputs`` accepts, in the order the loop keeps them.
+_OUTPUT_NAMES = OUTPUTS + TOTALS
+
 #: ``|omega| >= limit (1 - this)`` counts as saturated (the tolerance of :func:`jneedle.metrics.saturated_fraction`).
 SATURATION_TOLERANCE = 1e-6
 
@@ -360,16 +363,15 @@ _rollout_jit = jax.jit(_rollout, static_argnames=("num_steps", "checkpoint", "tr
 def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key, plant,
                    sensor, estimator, *, in_axes, num_steps, checkpoint, truncate=0, save_every=1, chunk_size=None,
                    outputs=OUTPUTS, mesh=None):
-    batched, merge = _split_batched((q0, controller, kappa, v, dt, target_depth, theta0_hat, position_noise, key,
-                                     plant, sensor, estimator), in_axes)
-    # The leaves shared by every needle (the path included), passed explicitly so a shard_map replicates them.
-    shared, rebuild = jax.tree.flatten((path, merge([None] * len(batched))), is_leaf=lambda x: x is None)
+    batched, shared, merge = _split_batched((q0, controller, kappa, v, dt, target_depth, theta0_hat,
+                                             position_noise, key, plant, sensor, estimator), in_axes)
+    # The leaves shared by every needle (the path too) are passed explicitly, so a shard_map replicates them.
+    shared = (path, shared)
 
     def single(batched_leaves, shared_leaves):
-        path, arguments = jax.tree.unflatten(rebuild, shared_leaves)
-        arguments = _split_batched(arguments, in_axes)[1](batched_leaves)
-        return _rollout(path, *arguments, num_steps=num_steps, checkpoint=checkpoint, truncate=truncate,
-                        save_every=save_every, outputs=outputs)
+        path, rest = shared_leaves
+        return _rollout(path, *merge(batched_leaves, rest), num_steps=num_steps, checkpoint=checkpoint,
+                        truncate=truncate, save_every=save_every, outputs=outputs)
 
     def run(batched_leaves, shared_leaves):
         if chunk_size is None:
@@ -389,16 +391,18 @@ def _rollout_batch(path, q0, controller, kappa, v, dt, target_depth, theta0_hat,
                          out_specs=PartitionSpec("batch"), check_vma=False)(batched, shared)
 
 
-def _split_batched(arguments: Any, in_axes: Any) -> tuple[list, Any]:
-    """The leaves of ``arguments`` with ``in_axes`` 0, and ``merge(leaves)`` that puts them back."""
+def _split_batched(arguments: Any, in_axes: Any) -> tuple[list, list, Any]:
+    """``(batched, shared, merge)``: the leaves of ``arguments`` with ``in_axes`` 0, the others, and
+    ``merge(batched, shared)`` that puts both back in place."""
     flat, treedef = jax.tree.flatten(arguments, is_leaf=lambda x: x is None)
     axes = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)[0]
 
-    def merge(batched_leaves):
-        leaves = iter(batched_leaves)
-        return jax.tree.unflatten(treedef, [next(leaves) if ax == 0 else leaf for leaf, ax in zip(flat, axes)])
+    def merge(batched_leaves, shared_leaves):
+        batched, shared = iter(batched_leaves), iter(shared_leaves)
+        return jax.tree.unflatten(treedef, [next(batched) if ax == 0 else next(shared) for ax in axes])
 
-    return [leaf for leaf, ax in zip(flat, axes) if ax == 0], merge
+    return ([leaf for leaf, ax in zip(flat, axes) if ax == 0], [leaf for leaf, ax in zip(flat, axes) if ax != 0],
+            merge)
 
 
 def _place(x: Any, sharding) -> Any:
@@ -599,17 +603,17 @@ def _check_save_every(save_every, owner) -> int:
 def _check_outputs(outputs, owner) -> tuple[str, ...]:
     """``outputs`` as a tuple in :data:`OUTPUTS` then :data:`TOTALS` order (None: all of them)."""
     if outputs is None:
-        return OUTPUTS + TOTALS
+        return _OUTPUT_NAMES
     names = tuple(outputs) if isinstance(outputs, (tuple, list, set, frozenset)) else None
     if names is None or not all(isinstance(name, str) for name in names):
         raise ValueError(f"{owner}: `outputs` must be a sequence of field names such as ('state', 'distance'), "
                          f"or None for all; got {outputs!r}.")
-    unknown = [name for name in names if name not in OUTPUTS + TOTALS]
+    unknown = [name for name in names if name not in _OUTPUT_NAMES]
     if unknown:
         raise ValueError(f"{owner}: `outputs` has unknown field(s) {', '.join(map(repr, unknown))}; "
                          f"allowed: rows {', '.join(OUTPUTS)}; totals {', '.join(TOTALS)} "
                          f"(status and last_state are always returned).")
-    return tuple(name for name in OUTPUTS + TOTALS if name in names)
+    return tuple(name for name in _OUTPUT_NAMES if name in names)
 
 
 def _prepare(q0, owner, batched):
@@ -850,9 +854,9 @@ def simulate_batch(
     mesh = None
     if sharded:
         # Only the batched leaves are split over the devices; the rest is replicated.
-        batched, merge = _split_batched(arguments, in_axes)
+        batched, shared, merge = _split_batched(arguments, in_axes)
         placed, mesh = shard_batch(batched, devices, batch)
-        arguments = merge(placed)
+        arguments = merge(placed, shared)
     trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
                                   checkpoint=bool(checkpoint),
                                   truncate=_check_truncate(truncate_gradient, "simulate_batch"),

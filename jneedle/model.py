@@ -96,7 +96,7 @@ def rotation_matrix(phi: ArrayLike, theta: ArrayLike) -> jnp.ndarray:
     # product (its other terms are exact zeros), without a 3x3 matmul per step.
     phi, theta = jnp.asarray(phi), jnp.asarray(theta)
     cos_phi, sin_phi, cos_theta, sin_theta = jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta)
-    zero = jnp.zeros_like(cos_phi * cos_theta)
+    zero = jnp.zeros(jnp.broadcast_shapes(phi.shape, theta.shape), jnp.result_type(cos_phi, cos_theta))
     rows = [[cos_theta, -sin_theta, zero],
             [cos_phi * sin_theta, cos_phi * cos_theta, -sin_phi],
             [sin_phi * sin_theta, sin_phi * cos_theta, cos_phi]]
