@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -47,14 +48,21 @@ def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
-def test_bad_flags_exit_2(tmp_path):
-    for flags in (["--steps", "-1"], ["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"], ["--lr", "inf"],
+def test_bad_flags_exit_2(capsys):
+    result = _run("--steps", "-1")  # the script itself, once
+    assert result.returncode == 2 and "error" in result.stderr
+    # The rest in this process (a fresh interpreter per flag cost 2 s each): the same main, the same exit.
+    for flags in (["--batch", "0"], ["--lr", "0"], ["--tune", "all"], ["--resume"], ["--lr", "inf"],
                   ["--lr", "nan"], ["--clip", "inf"], ["--damping", "inf"], ["--sigma-path", "0"],
                   ["--estimator", "adjoint"], ["--test-batch", "1"], ["--init", "straight", "--tune", "gains"],
                   ["--scenario", "planning-x"]):
-        result = _run(*flags)
-        assert result.returncode == 2, flags
-        assert "error" in result.stderr
+        try:
+            with pytest.raises(SystemExit) as exit_:
+                optimize_gains.main(flags)
+        finally:
+            jax.config.update("jax_enable_x64", True)  # main sets the precision (--x64) before some checks
+        assert exit_.value.code == 2, flags
+        assert "error" in capsys.readouterr().err, flags
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
