@@ -12,7 +12,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -345,8 +344,9 @@ def test_real_sigint_during_the_first_compile_exits_130_and_the_folder_resumes(f
     """No segfault, nothing swallowed: the handler only records the signal; the folder starts again from step 0."""
     scenario, _, reference = finished
     out = tmp_path / "run"
-    # A cache of its own, so that the validation rollout really compiles while the signal lands.
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=tempfile.mkdtemp(dir=tmp_path))
+    # No persistent compilation cache (a developer's), so that the validation rollout really compiles
+    # while the signal lands.
+    env = {name: value for name, value in os.environ.items() if name != "JAX_COMPILATION_CACHE_DIR"}
     process = _start(scenario, out, env=env)
     _wait_for(process, "validating the untuned scenario")
     process.send_signal(signal.SIGINT)
