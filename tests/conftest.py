@@ -22,26 +22,6 @@ settings.register_profile("explore", deadline=None, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
-# The files that take longest (worker seconds, measured on 2 cores on 2026-12-16), in that
-# order, go to the xdist workers first: with `--dist loadfile` xdist otherwise sends the
-# files with the most tests first, and a long file with few tests (test_distributed: one
-# test, 75 s) started last kept one worker busy alone for a minute at the end of the run.
-_LONGEST_FIRST = ("test_simulate.py", "test_optimize_gains.py", "test_totals.py", "test_needlebench.py",
-                  "test_tuning.py", "test_control.py", "test_cli_reliability.py", "test_distributed.py",
-                  "test_outputs.py", "test_tunable.py", "test_properties.py", "test_sensing.py",
-                  "test_selection.py", "test_readme.py", "test_xla_flags.py", "test_model.py")
-
-
-def pytest_configure(config):
-    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: keep the order below
-        config.option.loadscopereorder = False
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
-
-
 @pytest.fixture
 def rng():
     """A NumPy random generator with a fixed seed (independent of the library)."""
