@@ -48,6 +48,24 @@ def test_no_rows_keeps_the_outcome_and_the_final_state(full):
     np.testing.assert_array_equal(metrics.target_error(bare, [10.0, 0, 0]), metrics.target_error(full, [10.0, 0, 0]))
 
 
+@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
+def test_without_rows_the_stride_changes_nothing_and_the_step_is_compiled_once():
+    """With no row kept one scan runs (the padded steps of a stride would be frozen no-ops anyway)."""
+    def program(**options):
+        return jax.jit(lambda q0: jneedle.simulate(HELIX, q0, FL, kappa=0.002, num_steps=STEPS, **options)).lower(
+            Q0).as_text()
+
+    # The very program of stride 1; with rows, a stride adds loops (an inner scan between saved rows).
+    assert program(outputs=jneedle.TOTALS, save_every=7) == program(outputs=jneedle.TOTALS)
+    assert (program(outputs=("distance",), save_every=7).count("stablehlo.while")
+            > program(outputs=("distance",)).count("stablehlo.while"))
+    strided, single = _run(outputs=jneedle.TOTALS, save_every=7), _run(outputs=jneedle.TOTALS)
+    np.testing.assert_array_equal(strided.final_state, single.final_state)
+    assert int(strided.status) == int(single.status)
+    for name in jneedle.TOTALS:
+        np.testing.assert_array_equal(getattr(strided, name), getattr(single, name), err_msg=name)
+
+
 def test_order_and_repeats_do_not_matter():
     a = _run(outputs=["distance", "state", "distance"])
     b = _run(outputs=("state", "distance"))
