@@ -319,19 +319,19 @@ def _rollout(path, q0, controller, kappa, v, dt, target_depth, theta0_hat, posit
     # inner scan keeps only the carry, and XLA drops the unused row fields.
     # The step index lives in the carry and the noise (if any) is the only
     # scanned input, so memory is bounded by the saved rows, not num_steps.
-    chunks = -(-num_steps // save_every)
-    total = chunks * save_every
-    noise = None
-    if noisy:
-        noise = jnp.concatenate([position_noise, jnp.zeros((total - num_steps, 3), dtype)])
     if save_every == 1 or not saved:
-        # With no rows kept the stride changes nothing (the padded steps are frozen no-ops), and one scan
-        # compiles the step once instead of three times (row, inner scan, last row): 1.3 -> 0.8 s forward,
-        # 5.9 -> 3.4 s for a gradient, measured on the helix.
-        carry, rows = jax.lax.scan(body, init, None if noise is None else noise[:num_steps + 1],
-                                   length=num_steps + 1)
+        # With no rows kept the stride changes nothing (its padded steps would be frozen no-ops), and one
+        # scan compiles the step once instead of three times (row, inner scan, last row): 1.3 -> 0.8 s
+        # forward, 5.9 -> 3.3 s for a gradient, measured on the helix.
+        carry, rows = jax.lax.scan(body, init, position_noise if noisy else None, length=num_steps + 1)
         status = carry[status_index]
     else:
+        chunks = -(-num_steps // save_every)
+        total = chunks * save_every
+        noise = None
+        if noisy:
+            noise = jnp.concatenate([position_noise, jnp.zeros((total - num_steps, 3), dtype)])
+
         def chunk(carry, chunk_noise):
             carry, row = body(carry, None if chunk_noise is None else chunk_noise[0])
             carry, _ = jax.lax.scan(lambda c, x: (body(c, x)[0], None), carry,

@@ -7,7 +7,7 @@ import os
 # 2026-12-16 (compilation_cache.put_executable_and_time, tests/test_reference_rollouts.py).
 # A developer may still set JAX_COMPILATION_CACHE_DIR for local runs.
 
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)
 
