@@ -166,7 +166,7 @@ class Scenario:
                 if distance <= 0:
                     raise ScenarioError(f"obstacles[{index}]", f"contains the {what} {np.round(point, 6).tolist()} "
                                                                f"(signed distance {distance:.6g} mm)")
-        closest = np.asarray(self.path.point(project(self.path, jnp.asarray(target, jnp.asarray(self.q0).dtype))))
+        closest = np.asarray(_closest_point(self.path, jnp.asarray(target, jnp.asarray(self.q0).dtype)))
         miss = float(np.linalg.norm(closest - target))
         if miss > TARGET_TOLERANCE:
             raise ScenarioError("target", f"{np.round(target, 6).tolist()} is {miss:.4g} mm from the path (closest "
@@ -253,6 +253,17 @@ class TurningLimit:
                 f"makes {self.path_angle:.4g} rad with the x axis, more than the needle's {self.needle_angle:.4g} "
                 f"rad there (sin(theta) - kappa x is constant along every trajectory, docs/equations.md sec. 2; "
                 f"rotation only spins the heading about the x axis), so the tracking error will grow there")
+
+
+@jax.jit
+def _closest_point(path: Path, point: jax.Array) -> jax.Array:
+    """``(3,)`` the point of ``path`` closest to ``point`` (mm).
+
+    Compiled once per path type: called eagerly, the projection's Newton loop
+    (a ``fori_loop`` over a new closure) compiled again on every call, about
+    0.3 s of each :meth:`Scenario.check`.
+    """
+    return path.point(project(path, point))
 
 
 @jax.jit
