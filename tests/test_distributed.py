@@ -38,9 +38,9 @@ _PROGRAM = textwrap.dedent("""
     # Soft gains: the loop is smooth, so two programs agree to round-off over the horizon.
     controller = jneedle.FLController(k1=0.04, k2=0.4, kappa_hat=0.0022, lie_derivatives="closed_form")
     q0 = jnp.tile(scenario.q0, (6, 1)).at[:, 1].add(jnp.linspace(0.0, 0.1, 6))
+    # Every row (save_every=1): one compile of the step (a save_every > 1 with rows compiles it 3 times).
     trajectories = jneedle.simulate_batch(scenario.path, q0, controller, kappa=jnp.linspace(0.0019, 0.0021, 6),
-                                          num_steps=400, save_every=50, outputs=("state", "distance"),
-                                          devices=devices)
+                                          num_steps=400, outputs=("state", "distance"), devices=devices)
     result = {"state": gather(trajectories.state), "distance": gather(trajectories.distance),
               "status": gather(trajectories.status), "final_state": gather(trajectories.final_state)}
     if processes > 1:
@@ -93,7 +93,7 @@ def test_two_processes_gather_the_single_process_numbers(tmp_path):
                 process.kill()
     joined, alone = np.load(tmp_path / "joined.npz"), np.load(tmp_path / "alone.npz")
     assert set(joined.files) == set(alone.files)
-    assert joined["state"].shape == (6, 9, 5)
+    assert joined["state"].shape == (6, 401, 5)
     np.testing.assert_array_equal(joined["status"], alone["status"])
     for name in alone.files:
         np.testing.assert_allclose(joined[name], alone[name], rtol=1e-12, atol=1e-12, err_msg=name)

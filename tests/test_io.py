@@ -52,10 +52,14 @@ def test_reproduce_paper_script_runs(tmp_path):
     assert (out / "fig4_straight_line.png").stat().st_size > 10_000
 
 
-def test_reproduce_paper_rejects_unknown_scenario(tmp_path):
-    result = _run(["examples/reproduce_paper.py", "--scenarios", "nope", "--out", str(tmp_path)], tmp_path)
-    assert result.returncode == 2
-    assert "unknown scenario" in result.stderr
+def test_reproduce_paper_rejects_unknown_scenario(tmp_path, capsys):
+    from jneedle.cli import reproduce  # the program behind examples/reproduce_paper.py
+
+    # In this process (the script itself runs above; a fresh interpreter only to see a refusal cost 3 s).
+    with pytest.raises(SystemExit) as exit_:
+        reproduce.main(["--scenarios", "nope", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
+    assert "unknown scenario" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -31,8 +31,12 @@ def _run(*args):
     return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=600)
 
 
+_TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--val-batch", "2", "--test-batch", "2", "--pairs", "2",
+               "--validate-every", "1", "--checkpoint-every", "1", "--no-plots"]
+
+
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
-def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
+def test_bad_scenario_file_exits_2_with_one_line(tmp_path, capsys):
     with open("examples/scenarios/obstacle.json") as handle:
         data = json.load(handle)
     data["obstacles"][0]["radius"] = -5.0
@@ -43,8 +47,14 @@ def test_bad_scenario_file_exits_2_with_one_line(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "`obstacles[0].radius`" in lines[0] and "-5" in lines[0], result.stderr
     assert not (tmp_path / "out").exists()
-    missing = _run("--scenario", str(tmp_path / "none.json"))
-    assert missing.returncode == 2 and "cannot read the scenario file" in missing.stderr
+    # A missing file in this process (the script's exit status is checked above): the same main, the same exit
+    # (--x64, the suite's precision: the programs main compiles on its way are the ones later tests reuse).
+    try:
+        with pytest.raises(SystemExit) as missing:
+            optimize_gains.main(["--scenario", str(tmp_path / "none.json"), "--x64"])
+    finally:
+        jax.config.update("jax_enable_x64", True)  # main sets the precision (--x64) before reading the file
+    assert missing.value.code == 2 and "cannot read the scenario file" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
@@ -66,21 +76,23 @@ def test_bad_flags_exit_2(capsys):
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
-def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypatch):
+def test_existing_out_is_refused_and_default_out_is_numbered(tmp_path, monkeypatch, capsys):
     out = tmp_path / "taken"
     out.mkdir()
     (out / "result.json").write_text("{}")
-    result = _run("--out", str(out), "--steps", "0")
-    assert result.returncode == 2 and "refusing to overwrite" in result.stderr
+    # In this process (a fresh interpreter only to see a refusal cost 7 s): the same main, the same exit.
+    # The short run's scenario and flags: what main builds before it refuses is what reference_run reuses.
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            optimize_gains.main(["--scenario", _short_scenario(tmp_path), *_TUNE_FLAGS, "--out", str(out)])
+    finally:
+        jax.config.update("jax_enable_x64", True)  # main sets the precision (--x64) before the refusal
+    assert exit_.value.code == 2 and "refusing to overwrite" in capsys.readouterr().err
     assert (out / "result.json").read_text() == "{}"
     args = optimize_gains.parse_args([])
     monkeypatch.chdir(tmp_path)
     first = optimize_gains.create_out(args, "case", {})
     assert optimize_gains.create_out(args, "case", {}) == first + "-2"
-
-
-_TUNE_FLAGS = ["--x64", "--steps", "4", "--batch", "2", "--val-batch", "2", "--test-batch", "2", "--pairs", "2",
-               "--validate-every", "1", "--checkpoint-every", "1", "--no-plots"]
 
 
 @pytest.fixture(scope="module")

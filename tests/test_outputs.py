@@ -74,16 +74,19 @@ def test_order_and_repeats_do_not_matter():
 
 def test_metrics_and_loss_outputs_give_the_full_figures(full):
     obstacle = jneedle.Sphere(center=jnp.array([5.0, 3.0, 0.0]), radius=1.0)
+    # The figures as compiled programs (one per trajectory's fields), not op by op: half the compile time.
+    tracking_metrics = jax.jit(lambda trajectory: metrics.tracking_metrics(HELIX, trajectory, obstacles=[obstacle]))
     lean = _run(outputs=metrics.METRIC_OUTPUTS)
-    expected = metrics.tracking_metrics(HELIX, full, obstacles=[obstacle])
-    got = metrics.tracking_metrics(HELIX, lean, obstacles=[obstacle])
+    expected = tracking_metrics(full)
+    got = tracking_metrics(lean)
     for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got)):
         np.testing.assert_array_equal(a, b)
     weights = objectives.LossWeights()
     lean = _run(outputs=objectives.LOSS_OUTPUTS)
     kwargs = dict(target=[10.0, 0.0, 0.0], obstacles=[obstacle], omega_max=10.0, weights=weights)
-    for name, value in objectives.loss_terms(HELIX, full, **kwargs).items():
-        np.testing.assert_array_equal(objectives.loss_terms(HELIX, lean, **kwargs)[name], value, err_msg=name)
+    loss_terms = jax.jit(lambda trajectory: objectives.loss_terms(HELIX, trajectory, **kwargs))
+    for name, value in loss_terms(full).items():
+        np.testing.assert_array_equal(loss_terms(lean)[name], value, err_msg=name)
 
 
 def test_batch_and_noisy_sensor_outputs_match_the_full_batch():

@@ -80,7 +80,9 @@ KINDS = ["line", "arc", "helix", "bezier"]
 @given(data=st.data())
 def test_random_setups_give_finite_trajectories_with_the_invariant(kind, data):
     path, q0, controller, kappa = data.draw(setups(kind))
-    trajectory = jneedle.simulate(path, q0, controller, kappa=kappa, num_steps=NUM_STEPS)
+    # Only the rows checked below (a smaller program than every field).
+    trajectory = jneedle.simulate(path, q0, controller, kappa=kappa, num_steps=NUM_STEPS,
+                                  outputs=("state", "omega", "u", "distance", "z2", "z3", "a11", "a12", "active"))
     status = jneedle.Status(int(trajectory.status))
     assert status != jneedle.Status.nonfinite
     active = np.asarray(trajectory.active)
@@ -96,7 +98,8 @@ def test_random_setups_give_finite_trajectories_with_the_invariant(kind, data):
 def _final_distance(path, q0, kappa, gains):
     controller = control.FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA, saturation="smooth",
                                       damping=0.01)
-    trajectory = jneedle.simulate(path, q0, controller, kappa=kappa, num_steps=60, truncate_gradient=30)
+    trajectory = jneedle.simulate(path, q0, controller, kappa=kappa, num_steps=60, truncate_gradient=30,
+                                  outputs=("state", "z2"))  # the rows read here: a smaller program
     return jnp.sum(trajectory.z2) + jnp.sum(trajectory.state[-1, :3])
 
 
@@ -192,7 +195,9 @@ def test_a_member_does_not_depend_on_the_rest_of_its_batch():
     # arithmetic would show; soft gains: smooth, so round-off stays round-off.
     for gains in ((25.0, 10.0), (0.04, 0.4)):
         controller = jneedle.FLController(*gains, kappa_hat=0.0022)
-        run = lambda q, k: jneedle.simulate_batch(scenario.path, q, controller, kappa=k, num_steps=200)
+        # The rows compared below (status is always there): a smaller program than every field.
+        run = lambda q, k: jneedle.simulate_batch(scenario.path, q, controller, kappa=k, num_steps=200,
+                                                  outputs=("state", "omega", "u", "distance"))
         batch = run(q0, kappa)
         permutation = rng.permutation(100)
         shuffled = run(q0[permutation], kappa[permutation])
@@ -202,6 +207,7 @@ def test_a_member_does_not_depend_on_the_rest_of_its_batch():
                                           getattr(batch, name), err_msg=name)
             np.testing.assert_array_equal(getattr(companions, name)[0], getattr(batch, name)[0], err_msg=name)
         if gains == (0.04, 0.4):
-            alone = jneedle.simulate(scenario.path, q0[37], controller, kappa=kappa[37], num_steps=200)
+            alone = jneedle.simulate(scenario.path, q0[37], controller, kappa=kappa[37], num_steps=200,
+                                     outputs=("state",))
             np.testing.assert_allclose(alone.state, batch.state[37], rtol=0, atol=1e-12)
             assert int(alone.status) == int(batch.status[37])

@@ -224,8 +224,9 @@ def test_9_memory_does_not_grow_with_num_steps_when_rows_are_not_saved():
 def test_9_saved_rows_equal_the_full_run_with_noise():
     # (without noise: tests/test_simulate.py) the noise is the only scanned input, chunked with the rows
     noise = 0.01 * jax.random.normal(jax.random.key(0), (STEPS + 1, 3))
-    full = _run(position_noise=noise)
-    sparse = _run(position_noise=noise, save_every=40)
+    # Only the compared rows: smaller programs (a stride compiles the step three times).
+    full = _run(position_noise=noise, outputs=("state",))
+    sparse = _run(position_noise=noise, save_every=40, outputs=("state",))
     np.testing.assert_array_equal(sparse.state, full.state[::40])
     assert int(sparse.status) == int(full.status)
 
@@ -258,10 +259,12 @@ def test_11_a_true_tip_outside_the_tube_stops_even_when_the_image_is_on_the_path
     arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=radius, length=60.0)
     q0 = jnp.array([-0.5, radius - 0.1, 0, 0, 0.05])
     states = model.rollout_open_loop(q0, 1.0, jnp.zeros(steps), kappa, 0.01)
-    closest = jax.vmap(lambda p: arc.point(jneedle.project(arc, p)))(states[:, :3])
+    # One compiled program, not op by op (round-off aside, the same closest points).
+    closest = jax.jit(jax.vmap(lambda p: arc.point(jneedle.project(arc, p))))(states[:, :3])
     controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=kappa, dead_zone=1e3)
+    # Only the rows read below: a smaller program.
     trajectory = _run(path=arc, q0=q0, controller=controller, kappa=kappa, num_steps=steps,
-                      position_noise=closest - states[:, :3])
+                      position_noise=closest - states[:, :3], outputs=("state", "alignment", "active"))
     assert int(trajectory.status) == Status.tip_left_tube
     last = int(trajectory.active.sum()) - 1
     assert trajectory.state[last, 1] >= radius * (1 - 1e-3) > trajectory.state[last - 1, 1]
@@ -299,7 +302,8 @@ def test_12_closed_loop_float32_follows_float64_over_a_metre():
     steps = 100_000
     line = jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=steps * 0.01 + 5)
     controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=1.1e-5)
-    finals = [jneedle.simulate(line, Q0.astype(dtype), controller, kappa=1e-5, num_steps=steps,
+    # No rows (the final state only): one scan, the step compiled once instead of three times.
+    finals = [jneedle.simulate(line, Q0.astype(dtype), controller, kappa=1e-5, num_steps=steps, outputs=(),
                                save_every=steps).final_state for dtype in (jnp.float32, jnp.float64)]
     assert float(jnp.linalg.norm(finals[0][:3].astype(jnp.float64) - finals[1][:3])) < 1e-3
 

@@ -189,9 +189,10 @@ def test_a_lost_image_holds_the_previous_frame(latency):
 @pytest.mark.slow  # > 3 s on 2 cores (compiles)
 def test_imaging_at_the_control_rate_without_latency_is_the_perfect_sensor():
     controller = _controller()
-    perfect = _np(simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT))
+    rows = ("state", "state_estimate", "omega", "u", "distance", "active")  # the ones compared: smaller programs
+    perfect = _np(simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT, outputs=rows))
     imaging = _np(simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                           sensor=Imaging(period=1, latency=0, noise_std=0.0), key=jax.random.key(1)))
+                           sensor=Imaging(period=1, latency=0, noise_std=0.0), key=jax.random.key(1), outputs=rows))
     # the same frames, hence the same commands and states, to the bit
     for name in ("state", "state_estimate", "omega", "u", "active", "status"):
         np.testing.assert_array_equal(getattr(imaging, name), getattr(perfect, name), err_msg=name)
@@ -205,7 +206,8 @@ def test_hold_command_keeps_omega_constant_between_frames():
     period, latency = 5, 3
     controller = _controller()
     trajectory = _np(simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                              sensor=Imaging(period=period, latency=latency, hold_command=True)))
+                              sensor=Imaging(period=period, latency=latency, hold_command=True),
+                              outputs=("state_estimate", "omega", "u", "active")))  # the rows read here
     assert int(trajectory.status) in (Status.ok, Status.reached_end)
     active = trajectory.active
     k = np.arange(active.size)
@@ -247,7 +249,8 @@ def test_latency_degrades_tracking_and_dead_reckoning_recovers_it():
     def run(latency, estimator=None):
         trajectory = _np(simulate_batch(PATH, q0, controller, kappa=KAPPA, num_steps=OBSTACLE.num_steps, v=V,
                                         dt=DT, target_depth=OBSTACLE.target_depth,
-                                        sensor=Imaging(period=1, latency=latency), estimator=estimator))
+                                        sensor=Imaging(period=1, latency=latency), estimator=estimator,
+                                        outputs=("state", "distance", "active")))  # the rows read: smaller programs
         assert np.all(trajectory.status == Status.reached_end), trajectory.status
         active, distance = trajectory.active, trajectory.distance
         first_half = active & (trajectory.state[..., 0] < 70.0)
@@ -272,12 +275,13 @@ def test_batch_noise_of_needle_i_is_that_of_simulate_with_fold_in_key_i():
     key = jax.random.key(42)
     sensor = Imaging(period=5, latency=10, noise_std=sigma)
     q0 = jnp.tile(Q0_OFF, (3, 1))
+    rows = ("state", "state_estimate")  # the rows compared: smaller programs
     batch = _np(simulate_batch(PATH, q0, _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT, sensor=sensor,
-                               key=key))
+                               key=key, outputs=rows))
     for i in range(3):
         single = _np(simulate(PATH, q0[i], _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
                               sensor=Imaging(period=5, latency=10, noise_std=sigma[i]),
-                              key=jax.random.fold_in(key, i)))
+                              key=jax.random.fold_in(key, i), outputs=rows))
         np.testing.assert_allclose(batch.state_estimate[i], single.state_estimate, rtol=0, atol=1e-12)
         np.testing.assert_allclose(batch.state[i], single.state, rtol=0, atol=1e-12)
         assert int(batch.status[i]) == int(single.status)
@@ -346,7 +350,8 @@ def test_nan_noise_std_under_jit_ends_nonfinite():
     @jax.jit
     def run(noise_std):
         return simulate(PATH, Q0_OFF, _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                        sensor=Imaging(period=5, latency=10, noise_std=noise_std))
+                        sensor=Imaging(period=5, latency=10, noise_std=noise_std),
+                        outputs=("state", "active"))  # the rows read here: a smaller program
 
     assert int(run(0.05).status) in (Status.ok, Status.reached_end)
     trajectory = run(jnp.nan)
@@ -365,7 +370,7 @@ def test_gradient_through_latent_noisy_imaging_is_finite_and_matches_differences
     def loss(k2):
         controller = _controller(k1=1.0, k2=k2, saturation="smooth")
         trajectory = simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT, sensor=sensor,
-                              key=jax.random.key(2))
+                              key=jax.random.key(2), outputs=("distance",))  # the row it reads
         return jnp.mean(trajectory.distance)
 
     value, gradient = loss(2.0)

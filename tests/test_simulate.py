@@ -33,6 +33,10 @@ N_LONG = 10_000  # 100 mm of insertion
 N_SHORT = 400  # 4 mm of insertion
 OMEGA_MAX = 10.0
 
+# The rows the long (N_LONG) runs' tests read: one set, so that a path type's program is shared among them,
+# smaller than that of every row.
+LONG_ROWS = ("time", "state", "state_estimate", "omega", "active", "distance", "s", "z2", "z3")
+
 FIELDS = ("time", "state", "state_estimate", "omega", "omega_raw", "u", "s", "dn", "db", "distance", "z2", "z3",
           "u1", "u2", "a11", "a12", "active", "status")
 
@@ -115,7 +119,7 @@ def offset_runs():
     for name, (factory, theta0) in OFFSET_CASES.items():
         path = factory()
         q0 = _offset_start(path, theta0)
-        trajectory = simulate(path, q0, _controller(), kappa=KAPPA, num_steps=N_LONG)
+        trajectory = simulate(path, q0, _controller(), kappa=KAPPA, num_steps=N_LONG, outputs=LONG_ROWS)
         runs[name] = (path, q0, _np(trajectory))
     return runs
 
@@ -130,7 +134,8 @@ def test_needle_on_its_own_arc_stays_on_it(phi0, theta0):
     rotation = np.asarray(model.rotation_matrix(phi0, theta0))
     np.testing.assert_allclose(rotation[:, 0], model.tip_direction(q0), atol=1e-15)
     arc = paths.Arc(start=q0[:3], tangent=rotation[:, 0], bend=rotation[:, 1], radius=1 / KAPPA, length=120.0)
-    trajectory = simulate(arc, q0, FLController(k1=25.0, k2=10.0, kappa_hat=KAPPA), kappa=KAPPA, num_steps=N_LONG)
+    trajectory = simulate(arc, q0, FLController(k1=25.0, k2=10.0, kappa_hat=KAPPA), kappa=KAPPA, num_steps=N_LONG,
+                          outputs=LONG_ROWS)
     assert int(trajectory.status) == Status.ok
     assert bool(np.all(trajectory.active))
     distance = np.asarray(trajectory.distance)
@@ -225,7 +230,7 @@ def _z2_run(dt):
     k1, k2 = 0.01, 0.2
     controller = FLController(k1=k1, k2=k2, kappa_hat=KAPPA)
     q0 = jnp.array([0.0, 0.6, 0.8, 0.0, 0.05])  # 1 mm off the x axis
-    trajectory = _np(simulate(_x_line(), q0, controller, kappa=KAPPA, num_steps=N_LONG, dt=dt))
+    trajectory = _np(simulate(_x_line(), q0, controller, kappa=KAPPA, num_steps=N_LONG, dt=dt, outputs=LONG_ROWS))
     s = trajectory.s
     window = (np.arange(s.size) >= 3) & (s <= 45.0)
     assert np.all(trajectory.active) and np.all(np.diff(s) > 0)
@@ -491,13 +496,15 @@ def test_depth_parameter_on_an_arc():
     arc = _obstacle_arc()
     radius, angle = 130.0, math.asin(70.0 / 130.0)
     x = np.linspace(0.0, 140.0, 57)
-    u = np.asarray(jax.vmap(lambda xi: metrics.depth_parameter(arc, xi))(jnp.asarray(x)))
+    # Compiled programs, not op by op (a bisection of 60 halvings).
+    depth = jax.jit(lambda xi: metrics.depth_parameter(arc, xi))
+    u = np.asarray(jax.vmap(depth)(jnp.asarray(x)))
     np.testing.assert_allclose(u, _arc_x_inverse(x, radius, angle), rtol=0, atol=1e-9)
     # clamped outside the path's depth range
-    assert float(metrics.depth_parameter(arc, -5.0)) == 0.0
-    np.testing.assert_allclose(float(metrics.depth_parameter(arc, 200.0)), float(arc.length), rtol=1e-14)
+    assert float(depth(-5.0)) == 0.0
+    np.testing.assert_allclose(float(depth(200.0)), float(arc.length), rtol=1e-14)
     # differentiable in x: du/dx = 1 / cos(tangent angle)
-    slope = jax.grad(lambda xi: metrics.depth_parameter(arc, xi))(30.0)
+    slope = jax.jit(jax.grad(depth))(30.0)
     np.testing.assert_allclose(float(slope), 1 / np.cos(angle - _arc_x_inverse(30.0, radius, angle) / radius),
                                rtol=1e-9)
 
@@ -620,7 +627,8 @@ def test_helix_scenario_geometry():
     assert abs(radius - 5.98) < 0.01 and abs(torsion - 0.0166) < 1e-4
     np.testing.assert_allclose(float(path.torsion), torsion, rtol=1e-12)
     s = np.linspace(0.0, float(path.length), 4001)
-    points = np.asarray(jax.vmap(path.point)(jnp.asarray(s)))
+    point = jax.jit(jax.vmap(path.point))  # one program per shape, not op by op
+    points = np.asarray(point(jnp.asarray(s)))
     np.testing.assert_allclose(points[0], 0.0, atol=1e-14)
     # the axis is parallel to +x: x grows as cos(alpha) s, the cross-section is a circle of the helix radius
     np.testing.assert_allclose(points[:, 0], math.cos(alpha) * s, atol=1e-9)
@@ -635,7 +643,7 @@ def test_helix_scenario_geometry():
     # curvature and torsion by NumPy finite differences of the points
     h = 1e-2
     u = np.linspace(5.0, float(path.length) - 5.0, 7)
-    p = [np.asarray(jax.vmap(path.point)(jnp.asarray(u + j * h))) for j in (-2, -1, 0, 1, 2)]
+    p = [np.asarray(point(jnp.asarray(u + j * h))) for j in (-2, -1, 0, 1, 2)]
     d1 = (p[3] - p[1]) / (2 * h)
     d2 = (p[3] - 2 * p[2] + p[1]) / h**2
     d3 = (p[4] - 2 * p[3] + 2 * p[1] - p[0]) / (2 * h**3)
@@ -712,9 +720,10 @@ def _to_float32(tree):
 
 def _scenario_ensemble(sc):
     starts = scenarios.perturbed_starts(sc, jax.random.key(0), 4)
-    trajectories = _np(sc.run(q0=starts))
-    rmse = np.asarray(jax.vmap(metrics.rmse)(trajectories))
-    clearance = np.asarray(jax.vmap(lambda tr: metrics.clearance(tr, sc.obstacles))(trajectories))
+    # Only the rows read here (a smaller program), and each metric as one program rather than op by op.
+    trajectories = _np(sc.run(q0=starts, outputs=("state", "omega", "distance", "active")))
+    rmse = np.asarray(jax.jit(jax.vmap(metrics.rmse))(trajectories))
+    clearance = np.asarray(jax.jit(jax.vmap(lambda tr: metrics.clearance(tr, sc.obstacles)))(trajectories))
     return trajectories, rmse, clearance
 
 
@@ -769,7 +778,9 @@ def _gradient_setup(lie_derivatives):
                         length=100.0)
         controller = FLController(k1=k1, k2=k2, kappa_hat=1.1 * KAPPA, saturation="smooth",
                                   lie_derivatives=lie_derivatives)
-        trajectory = simulate(arc, q0, controller, kappa=KAPPA, num_steps=300, checkpoint=checkpoint)
+        # Only the rows the RMSE reads: a smaller program to compile, the same loss.
+        trajectory = simulate(arc, q0, controller, kappa=KAPPA, num_steps=300, checkpoint=checkpoint,
+                              outputs=("distance", "active"))
         return metrics.rmse(trajectory)
 
     return loss, jnp.array([25.0, 10.0, 300.0])
@@ -809,14 +820,17 @@ def _central_difference(loss, params, direction, h):
 def test_gradient_of_rmse_matches_finite_differences():
     """Reverse mode (closed-form a11, a12: the cheaper program to compile) against central differences."""
     loss, params = _gradient_setup("closed_form")
-    gradient = np.asarray(jax.grad(loss)(params))
+    # One compiled program per checkpoint flag; the differences take its value part (no forward program).
+    value_and_grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    value, gradient = value_and_grad(params, False)
+    gradient = np.asarray(gradient)
     assert np.all(np.isfinite(gradient)) and np.all(gradient != 0)
     for i, h in enumerate((1e-4, 1e-4, 1e-2)):
-        central = _central_difference(loss, params, jnp.zeros(3).at[i].set(1.0), h)
+        central = _central_difference(lambda p: value_and_grad(p, False)[0], params, jnp.zeros(3).at[i].set(1.0), h)
         np.testing.assert_allclose(gradient[i], central, rtol=1e-4)
-    checkpointed = np.asarray(jax.grad(lambda p: loss(p, checkpoint=True))(params))
-    np.testing.assert_allclose(checkpointed, gradient, rtol=0, atol=1e-12 * np.max(np.abs(gradient)))
-    np.testing.assert_allclose(float(loss(params, checkpoint=True)), float(loss(params)), rtol=0, atol=1e-15)
+    checkpointed_value, checkpointed = value_and_grad(params, True)
+    np.testing.assert_allclose(np.asarray(checkpointed), gradient, rtol=0, atol=1e-12 * np.max(np.abs(gradient)))
+    np.testing.assert_allclose(float(checkpointed_value), float(value), rtol=0, atol=1e-15)
 
 
 @pytest.mark.slow
@@ -824,9 +838,12 @@ def test_forward_derivative_with_autodiff_lie_derivatives():
     """Forward mode through the default (autodiff) a11, a12: derivatives of derivatives of the projection."""
     loss, params = _gradient_setup("autodiff")
     direction = jnp.array([1.0, 0.5, 100.0])
-    value, derivative = jax.jvp(loss, (params,), (direction,))
+    # One compiled program; the differences take its primal part (no forward program).
+    jvp = jax.jit(lambda p: jax.jvp(loss, (p,), (direction,)))
+    value, derivative = jvp(params)
     assert np.isfinite(float(value)) and float(derivative) != 0
-    np.testing.assert_allclose(float(derivative), _central_difference(loss, params, direction, 1e-4), rtol=1e-4)
+    central = _central_difference(lambda p: jvp(p)[0], params, direction, 1e-4)
+    np.testing.assert_allclose(float(derivative), central, rtol=1e-4)
 
 
 @pytest.mark.slow
@@ -840,24 +857,26 @@ def test_truncated_gradient_is_the_gradient_of_the_last_window():
         return FLController(k1=gains[0], k2=gains[1], kappa_hat=1.1 * KAPPA)
 
     def final(gains, start, steps, theta0_hat, truncate):
+        # No rows (only the final state is read): the smallest program.
         trajectory = simulate(line, start, controller(gains), kappa=KAPPA, num_steps=steps, theta0_hat=theta0_hat,
-                              truncate_gradient=truncate)
-        return trajectory.final_state[:3]
+                              truncate_gradient=truncate, outputs=())
+        position = trajectory.final_state[:3]
+        return position, position  # (output, aux): the values come with the derivatives, no forward program
 
     gains = jnp.array([0.05, 0.4])
     # Forward mode (two gains): stop_gradient zeroes tangents too, and it compiles faster than reverse.
-    truncated = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], window))(gains)
-    exact = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], 0))(gains)
+    truncated, truncated_value = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], window), has_aux=True)(gains)
+    exact, _ = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], 0), has_aux=True)(gains)
     # The reference: a new rollout from the state at step 200, with the controller's theta estimate there.
     cut = 2 * window
-    full = simulate(line, q0, controller(gains), kappa=KAPPA, num_steps=num_steps)
+    full = simulate(line, q0, controller(gains), kappa=KAPPA, num_steps=num_steps, outputs=("state",))
     start = full.state[cut]
     theta_hat = q0[4] + 1.1 * KAPPA * 1.0 * cut * 0.01
-    reference = jax.jacfwd(lambda g: final(g, start, num_steps - cut, theta_hat, 0))(gains)
+    reference, _ = jax.jacfwd(lambda g: final(g, start, num_steps - cut, theta_hat, 0), has_aux=True)(gains)
     np.testing.assert_allclose(truncated, reference, rtol=1e-7, atol=1e-12)
     assert not np.allclose(truncated, exact, rtol=1e-3)
     # Values are untouched.
-    np.testing.assert_array_equal(final(gains, q0, num_steps, q0[4], window), full.final_state[:3])
+    np.testing.assert_array_equal(truncated_value, full.final_state[:3])
     with pytest.raises(ValueError, match="truncate_gradient"):
         final(gains, q0, 10, q0[4], -1)
 
@@ -867,13 +886,17 @@ def test_save_every_keeps_the_same_states_at_the_saved_steps():
     line = _x_line()
     q0 = jnp.array([0.0, 0.4, -0.3, 0.2, 0.05])
     controller = _controller()
-    full = simulate(line, q0, controller, kappa=KAPPA, num_steps=95)
+    # Only the compared rows: smaller programs (each stride compiles the step three times).
+    fields = ("state", "time", "omega", "distance", "u", "s", "active")
+    # (As NumPy arrays: the row picks below are then no compiled gathers.)
+    full = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=95, outputs=fields))
     for save_every in (10, 95):  # one that divides nothing, and start and end only
-        sparse = simulate(line, q0, controller, kappa=KAPPA, num_steps=95, save_every=save_every)
+        sparse = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=95, save_every=save_every,
+                              outputs=fields))
         saved = np.arange(0, 95 + save_every, save_every)
         assert sparse.state.shape[0] == len(saved)
         inside = saved[saved <= 95]
-        for field in ("state", "time", "omega", "distance", "u", "s", "active"):
+        for field in fields:
             np.testing.assert_array_equal(getattr(sparse, field)[: len(inside)], getattr(full, field)[inside])
         np.testing.assert_array_equal(sparse.final_state, full.final_state)
         assert int(sparse.status) == int(full.status)
@@ -940,8 +963,9 @@ def test_simulate_validation(overrides, field):
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_position_noise_is_what_the_controller_sees(rng):
     noise = 0.01 * rng.standard_normal((11, 3))
-    trajectory = _np(_call(position_noise=jnp.asarray(noise)))
-    clean = _np(_call())
+    rows = ("state", "state_estimate", "distance", "omega_raw")  # only those read: smaller programs
+    trajectory = _np(_call(position_noise=jnp.asarray(noise), outputs=rows))
+    clean = _np(_call(outputs=rows))
     assert trajectory.state.shape == (11, 5)
     np.testing.assert_allclose(trajectory.state_estimate[:, :3], trajectory.state[:, :3] + noise, rtol=0, atol=1e-14)
     # the recorded distance is the true one: |(y, z)| of the tip on the x axis

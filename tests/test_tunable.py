@@ -117,8 +117,13 @@ def test_surrogate_gradient_matches_central_differences(controller):
     def loss(gains):
         return tuning.surrogate_loss(dict(params, gains=gains), condition, problem)[0]
 
-    gradient = jax.jit(jax.grad(loss))(params["gains"])
-    value = jax.jit(loss)
+    # One program: the differences take the loss from the gradient's (a separate forward one costs a compile).
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    gradient = value_and_grad(params["gains"])[1]
+
+    def value(gains):
+        return value_and_grad(gains)[0]
+
     assert all(bool(jnp.isfinite(g)) for g in gradient.values())
     assert any(abs(float(g)) > 1e-6 for g in gradient.values())  # the loss does depend on them
     h = 1e-5

@@ -123,11 +123,14 @@ def test_reach_penalty_gradient_matches_finite_differences():
         return objectives.reach_penalty(jneedle.Bezier(points.at[2:4].set(free)), start, 0.0018, margin=0.1)
 
     free = points[2:4]
-    gradient = np.asarray(jax.grad(penalty)(free))
+    # One compiled program for the gradient and the differences (op by op, ~100 small ones).
+    value_and_grad = jax.jit(jax.value_and_grad(penalty))
+    gradient = np.asarray(value_and_grad(free)[1])
     assert np.abs(gradient).max() > 1e-3
     h = 1e-6
     for index in np.ndindex(free.shape):
-        fd = (float(penalty(free.at[index].add(h))) - float(penalty(free.at[index].add(-h)))) / (2 * h)
+        fd = (float(value_and_grad(free.at[index].add(h))[0])
+              - float(value_and_grad(free.at[index].add(-h))[0])) / (2 * h)
         np.testing.assert_allclose(gradient[index], fd, rtol=1e-5, atol=1e-9)
 
 
@@ -168,16 +171,24 @@ def _small_problem(batch=2, num_steps=200, k1=0.04, k2=0.4, offset_std=0.5, head
     return problem, tuning.initial_params(bezier, {"k1": k1, "k2": k2})
 
 
+#: ``((loss, aux), grad)`` of the batch loss; the problem is an argument, so problems that differ only in values
+#: (uncertainty, damping) share one compilation (`checkpoint`, `batch` and the horizon are static).
+_loss_value_and_grad = jax.jit(jax.value_and_grad(tuning.loss_and_metrics, has_aux=True))
+
+
 @pytest.mark.slow
 def test_loss_gradient_matches_finite_differences_with_and_without_checkpoint():
     key = jax.random.key(3)
     gradients = []
     for checkpoint in (True, False):
         problem, params = _small_problem(checkpoint=checkpoint)
-        gradients.append(jax.jit(jax.grad(lambda p: tuning.loss_and_metrics(p, key, problem)[0]))(params))
+        gradients.append(_loss_value_and_grad(params, key, problem)[1])
     # The forward pass does not depend on `checkpoint`: one finite-difference
-    # check, and the two gradients must agree.
-    loss = jax.jit(lambda p: tuning.loss_and_metrics(p, key, problem)[0])
+    # check, and the two gradients must agree. The differences take the loss
+    # from the program already compiled (no separate forward one).
+    def loss(p):
+        return _loss_value_and_grad(p, key, problem)[0][0]
+
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     flat_grad = jax.flatten_util.ravel_pytree(gradients[0])[0]
     assert np.all(np.isfinite(flat_grad))
@@ -198,8 +209,8 @@ def test_gradients_finite_at_singular_points():
     problem = tuning.TuningProblem(scenario=problem.scenario, head=problem.head, tail=problem.tail,
                                    uncertainty=tuning.Uncertainty(offset_std=0.0, heading_std=0.0),
                                    weights=problem.weights, damping=0.0, tune="both", batch=2)
-    (value, aux), grad = jax.jit(jax.value_and_grad(
-        lambda p: tuning.loss_and_metrics(p, jax.random.key(0), problem), has_aux=True))(params)
+    # The same static structure as the finite-difference test's checkpointed problem: one program for both.
+    (value, aux), grad = _loss_value_and_grad(params, jax.random.key(0), problem)
     assert np.isfinite(float(value))
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(grad))
     assert float(aux["w_effort"]) > 0.1 * float(problem.weights.effort)  # the rotation saturates (duty cycling)

@@ -69,9 +69,12 @@ _PROGRAM = textwrap.dedent("""
         # saturated gains it is chaotic: any two programs' runs part after a few hundred steps).
         controller = jneedle.FLController(k1=0.04, k2=0.4, kappa_hat=scenario.kappa_hat)
         q0 = jnp.tile(scenario.q0, (3, 1)).at[:, 1].add(jnp.array([0.0, 0.05, -0.05]))
+        # Only the rows compared below: smaller loop bodies, quicker compiles, the same loops.
         batch = jneedle.simulate_batch(scenario.path, q0, controller, kappa=scenario.kappa, num_steps=3000,
-                                       save_every=100, target_depth=scenario.target_depth)
-        one = jneedle.simulate(scenario.path, q0[0], controller, kappa=scenario.kappa, num_steps=3000)
+                                       save_every=100, target_depth=scenario.target_depth,
+                                       outputs=("state", "omega"))
+        one = jneedle.simulate(scenario.path, q0[0], controller, kappa=scenario.kappa, num_steps=3000,
+                               outputs=("state", "distance"))
         rows += [np.asarray(batch.state).ravel(), np.asarray(batch.omega).ravel(), np.asarray(one.state).ravel(),
                  np.asarray(one.distance).ravel()]
     np.save(sys.argv[2], np.concatenate(rows))
