@@ -302,9 +302,9 @@ def test_12_closed_loop_float32_follows_float64_over_a_metre():
     steps = 100_000
     line = jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=steps * 0.01 + 5)
     controller = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=1.1e-5)
-    # No rows (the final state only): one scan, the step compiled once instead of three times.
-    finals = [jneedle.simulate(line, Q0.astype(dtype), controller, kappa=1e-5, num_steps=steps, outputs=(),
-                               save_every=steps).final_state for dtype in (jnp.float32, jnp.float64)]
+    # No rows (the final state only): one scan, the step compiled once (a stride would change nothing).
+    finals = [jneedle.simulate(line, Q0.astype(dtype), controller, kappa=1e-5, num_steps=steps,
+                               outputs=()).final_state for dtype in (jnp.float32, jnp.float64)]
     assert float(jnp.linalg.norm(finals[0][:3].astype(jnp.float64) - finals[1][:3])) < 1e-3
 
 

@@ -180,7 +180,10 @@ def test_the_rotation_total_is_differentiable_and_its_gradient_matches_finite_di
     # One compiled program; the difference takes its value part (no separate forward program).
     value_and_grad = jax.jit(jax.value_and_grad(rotation))
     grad = float(value_and_grad(jnp.asarray(k1))[1])
-    value = lambda k: float(value_and_grad(jnp.asarray(k))[0])  # noqa: E731
+
+    def value(k):
+        return float(value_and_grad(jnp.asarray(k))[0])
+
     difference = (value(k1 + h) - value(k1 - h)) / (2 * h)
     assert np.isfinite(grad) and abs(grad) > 1e-6
     np.testing.assert_allclose(grad, difference, rtol=1e-5)
