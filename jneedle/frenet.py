@@ -221,13 +221,27 @@ def project(
     if u_guess is None:
         if not _validate.is_count(num_samples, 2):
             raise ValueError(f"project: `num_samples` must be an int >= 2, got {num_samples!r}.")
+    else:
+        u_guess = jnp.asarray(u_guess, p.dtype)
+        if u_guess.shape != ():
+            raise ValueError(f"project: `u_guess` must be a scalar, got shape {u_guess.shape}.")
+    return _solve(path, p, u_guess, newton_steps, None if u_guess is not None else num_samples)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _solve(path: Path, p: jax.Array, u_guess: jax.Array | None, newton_steps: int,
+           num_samples: int | None) -> jax.Array:
+    """:func:`project` after its checks, compiled once per path type and option.
+
+    Called eagerly, the Newton ``fori_loop`` (a scan over a new closure) would
+    compile again on every call, about 0.3 s each; inside a caller's ``jit``
+    this is inlined.
+    """
+    if u_guess is None:
         u0 = _coarse_guess(path, p, num_samples)
     else:
-        u0 = jnp.asarray(u_guess, p.dtype)
-        if u0.shape != ():
-            raise ValueError(f"project: `u_guess` must be a scalar, got shape {u0.shape}.")
         u_min, u_max = path.domain
-        u0 = jnp.clip(u0, u_min, u_max)
+        u0 = jnp.clip(u_guess, u_min, u_max)
     return _project(newton_steps, path, p, u0)
 
 

@@ -257,12 +257,7 @@ class TurningLimit:
 
 @jax.jit
 def _closest_point(path: Path, point: jax.Array) -> jax.Array:
-    """``(3,)`` the point of ``path`` closest to ``point`` (mm).
-
-    Compiled once per path type: called eagerly, the projection's Newton loop
-    (a ``fori_loop`` over a new closure) compiled again on every call, about
-    0.3 s of each :meth:`Scenario.check`.
-    """
+    """``(3,)`` the point of ``path`` closest to ``point`` (mm), as one compiled program per path type."""
     return path.point(project(path, point))
 
 

@@ -908,6 +908,22 @@ def _arc32(path64):
     )
 
 
+def test_eager_projections_compile_once_per_path_type_and_option():
+    """Called eagerly (a notebook loop), new tips, guesses and path values reuse one compiled projection."""
+    helix = paths.Helix(start=jnp.zeros(3), tangent=jnp.array([1.0, 0.0, 0.0]), normal=jnp.array([0.0, 1.0, 0.0]),
+                        curvature=0.02, torsion=0.01, length=100.0)
+    frenet.project(helix, jnp.array([1.0, 2.0, 3.0]))
+    frenet.project(helix, jnp.array([1.0, 2.0, 3.0]), 0.5)
+    before = frenet._solve._cache_size()
+    for shift in (0.5, 1.0, 2.0):
+        other = dataclasses.replace(helix, curvature=jnp.asarray(0.02 + 0.01 * shift))
+        frenet.project(other, jnp.array([1.0, 2.0 + shift, 3.0]))
+        frenet.project(other, jnp.array([1.0, 2.0, 3.0 + shift]), shift)
+    assert frenet._solve._cache_size() == before
+    frenet.project(helix, jnp.array([1.0, 2.0, 3.0]), newton_steps=4)  # a static option: one more program
+    assert frenet._solve._cache_size() == before + 1
+
+
 def test_float32_smoke(rng):
     path64, ref = _make("arc")
     path32 = _arc32(path64)
