@@ -598,10 +598,12 @@ def _check_truncate(truncate_gradient, owner) -> int:
     return int(truncate_gradient)
 
 
-def _check_save_every(save_every, owner) -> int:
+def _check_save_every(save_every, outputs, owner) -> int:
+    """``save_every`` as the loop's static stride: 1 when ``outputs`` keeps no rows (the stride then changes
+    nothing, and one compiled program serves every ``save_every``)."""
     if not _validate.is_count(save_every, 1):
         raise ValueError(f"{owner}: `save_every` must be an int >= 1, got {save_every!r}.")
-    return int(save_every)
+    return int(save_every) if set(outputs) - set(TOTALS) else 1
 
 
 def _check_outputs(outputs, owner) -> tuple[str, ...]:
@@ -691,8 +693,9 @@ def simulate(
             ``"saturated_steps"``, ``"active_steps"``: over every period, whatever
             ``save_every`` keeps); the others are None in the result and cost
             nothing. Default None: every field and total. ``status`` and ``last_state`` are always returned, so
-            ``outputs=()`` with ``save_every=num_steps`` is the cheapest run
-            (the outcome and the final state). The states are the same whatever
+            ``outputs=()`` is the cheapest run (the outcome and the final
+            state); with no rows kept ``save_every`` changes nothing, and
+            every value of it shares one compiled program. The states are the same whatever
             is asked for.
         plant: the needle (:mod:`jneedle.plants`); default
             :class:`~jneedle.plants.ReducedBicycle` (the paper's model). Its
@@ -723,6 +726,7 @@ def simulate(
     """
     q0 = _prepare(q0, "simulate", batched=False)
     num_steps = _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate")
+    outputs = _check_outputs(outputs, "simulate")
     theta0_hat = q0[4] if theta0_hat is None else theta0_hat
     plant, sensor, estimator, key = _parts(plant, sensor, estimator, key, "simulate")
     if key is not None and key.ndim != 0:
@@ -743,8 +747,7 @@ def simulate(
                         plant, sensor, estimator,
                         num_steps=num_steps, checkpoint=bool(checkpoint),
                         truncate=_check_truncate(truncate_gradient, "simulate"),
-                        save_every=_check_save_every(save_every, "simulate"),
-                        outputs=_check_outputs(outputs, "simulate"))
+                        save_every=_check_save_every(save_every, outputs, "simulate"), outputs=outputs)
 
 
 def simulate_batch(
@@ -806,6 +809,7 @@ def simulate_batch(
     """
     q0 = _prepare(q0, "simulate_batch", batched=True)
     num_steps = _check_inputs(path, controller, kappa, v, dt, num_steps, "simulate_batch")
+    outputs = _check_outputs(outputs, "simulate_batch")
     batch = q0.shape[0]
 
     def axis(name: str, x: Any, single_ndim: int):
@@ -864,8 +868,8 @@ def simulate_batch(
     trajectories = _rollout_batch(path, *arguments, in_axes=in_axes, num_steps=num_steps,
                                   checkpoint=bool(checkpoint),
                                   truncate=_check_truncate(truncate_gradient, "simulate_batch"),
-                                  save_every=_check_save_every(save_every, "simulate_batch"), chunk_size=chunk_size,
-                                  outputs=_check_outputs(outputs, "simulate_batch"), mesh=mesh)
+                                  save_every=_check_save_every(save_every, outputs, "simulate_batch"),
+                                  chunk_size=chunk_size, outputs=outputs, mesh=mesh)
     if sharded:
         trajectories = jax.tree.map(lambda x: x[:batch], trajectories)
     return trajectories

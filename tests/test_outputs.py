@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jneedle
-from jneedle import metrics, objectives, sensing
+from jneedle import closed_loop, metrics, objectives, sensing
 
 HELIX = jneedle.scenarios.helix().path
 Q0 = jneedle.scenarios.helix().q0 + jnp.array([0.0, 0.3, -0.2, 0.1, 0.0])
@@ -59,7 +59,9 @@ def test_without_rows_the_stride_changes_nothing_and_the_step_is_compiled_once()
     assert program(outputs=jneedle.TOTALS, save_every=7) == program(outputs=jneedle.TOTALS)
     assert (program(outputs=("distance",), save_every=7).count("stablehlo.while")
             > program(outputs=("distance",)).count("stablehlo.while"))
+    before = closed_loop._rollout_jit._cache_size()
     strided, single = _run(outputs=jneedle.TOTALS, save_every=7), _run(outputs=jneedle.TOTALS)
+    assert closed_loop._rollout_jit._cache_size() <= before + 1  # and one compiled program for both strides
     np.testing.assert_array_equal(strided.final_state, single.final_state)
     assert int(strided.status) == int(single.status)
     for name in jneedle.TOTALS:
