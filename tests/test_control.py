@@ -118,7 +118,8 @@ _project_batch = fast_jit(jax.vmap(lambda path, p: frenet.project(path, p), in_a
 
 
 def _tree_finite(tree):
-    return all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(tree))
+    # NumPy: jnp would compile an isfinite and an all per leaf shape.
+    return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree_util.tree_leaves(tree))
 
 
 # --------------------------------------------------------------------------------------
@@ -682,16 +683,18 @@ def test_exactly_symmetric_planar_state_still_rotates(lie):
     the command must not be 0, or the needle would never leave the plane of symmetry."""
     line = paths.Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=140.0)
     controller = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, lie_derivatives=lie)
+    # One program per dtype, the projection included; the theta = 0 case below reuses the float64 one.
+    command = fast_jit(lambda line, q, ctrl: control.fl_omega(line, q, frenet.project(line, q[:3]), ctrl, 1.0))
+    cast = {dtype: (lambda tree, dtype=dtype: jax.tree.map(lambda x: jnp.asarray(x, dtype), tree))
+            for dtype in (jnp.float32, jnp.float64)}
     for dtype in (jnp.float32, jnp.float64):
         q = jnp.array([10.0, 0.5, 0.0, 0.0, 0.05], dtype)
-        u = frenet.project(jax.tree.map(lambda x: jnp.asarray(x, dtype), line), q[:3])
-        cmd = jax.jit(control.fl_omega)(jax.tree.map(lambda x: jnp.asarray(x, dtype), line), q, u,
-                                         jax.tree.map(lambda x: jnp.asarray(x, dtype), controller), 1.0)
+        cmd = command(cast[dtype](line), q, cast[dtype](controller))
         assert float(cmd.chained.a11) == 0.0
         assert abs(float(cmd.omega)) == pytest.approx(10.0)
     # theta = 0: rotation cannot act, so no rotation is commanded.
     q = jnp.array([10.0, 0.5, 0.0, 0.0, 0.0])
-    cmd = control.fl_omega(line, q, frenet.project(line, q[:3]), controller, 1.0)
+    cmd = command(cast[jnp.float64](line), q, cast[jnp.float64](controller))
     assert float(cmd.omega) == 0.0
 
 
@@ -701,7 +704,7 @@ def test_damped_inversion_is_smooth_across_a11_zero():
     exact = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, saturation="none", lie_derivatives="closed_form")
     damped = control.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, saturation="none",
                                   lie_derivatives="closed_form", damping=0.01)
-    command = jax.jit(lambda q, c: control.fl_omega(line, q, frenet.project(line, q[:3]), c, 1.0))
+    command = fast_jit(lambda q, c: control.fl_omega(line, q, frenet.project(line, q[:3]), c, 1.0))
     # Turning phi moves a11 through 0 (near phi = 0.95 for this state).
     commands = [command(jnp.array([10.0, 0.5, 0.7, phi, 0.3]), damped) for phi in np.linspace(0.85, 1.05, 81)]
     a11 = np.array([float(c.chained.a11) for c in commands])

@@ -20,6 +20,7 @@ from jax.test_util import check_grads
 from scipy.integrate import solve_ivp
 
 from jneedle import model, numerics
+from _reference import fast_jit  # noqa: E402
 
 # ---------------------------------------------------------------------------
 # Independent references
@@ -296,7 +297,7 @@ def _random_step_inputs(rng, n):
     return q, v, omega, kappa, dt
 
 
-_batched_step = jax.jit(jax.vmap(model.step))
+_batched_step = fast_jit(jax.vmap(model.step))
 
 
 def test_negative_dt_inverts_step(rng):
@@ -345,16 +346,18 @@ def test_dynamics_matches_numpy_formula(rng):
         np.testing.assert_allclose(got, rhs_np(0.0, q, v, omega, kappa), rtol=1e-14, atol=1e-14)
 
 
+@fast_jit
+def _step_time_jvp(q, v, omega, kappa):
+    """step at dt = 0 and its derivative in dt; v, omega, kappa are arguments, so every case shares one program."""
+    return jax.jvp(lambda dt: model.step(q, v, omega, kappa, dt), (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+
+
 @pytest.mark.parametrize(
     "v, omega, kappa", [(2.0, 3.0, 0.002), (2.0, 0.0, 0.002), (2.0, 0.04, 0.02), (2.0, -0.04, 0.02), (1.0, 2.0, 0.0)]
 )
 def test_dynamics_is_time_derivative_of_step(v, omega, kappa):
     q = jnp.array([1.0, -2.0, 0.5, 0.8, 0.3])
-
-    def flow(dt):
-        return model.step(q, v, omega, kappa, dt)
-
-    value, tangent = jax.jvp(flow, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+    value, tangent = _step_time_jvp(q, v, omega, kappa)
     np.testing.assert_allclose(np.asarray(value), np.asarray(q), rtol=0, atol=0)
     expected = rhs_np(0.0, np.asarray(q), v, omega, kappa)
     np.testing.assert_allclose(np.asarray(tangent), expected, rtol=1e-14, atol=1e-14)
@@ -380,7 +383,7 @@ _GRAD_POINTS = {
 
 
 _jit_step = jax.jit(model.step)
-_jit_step_jacobians = jax.jit(
+_jit_step_jacobians = fast_jit(
     lambda *args: (
         jax.jacfwd(model.step, argnums=(0, 1, 2, 3, 4))(*args),
         jax.jacrev(model.step, argnums=(0, 1, 2, 3, 4))(*args),
@@ -440,8 +443,8 @@ def test_rollout_gradients_match_finite_differences(rng):
     omegas[3], omegas[7], omegas[11] = 0.0, kappa * v, -kappa * v  # sinc singularities along the way
 
     final = jax.jit(lambda k, w: model.rollout_open_loop(q0, v, w, k, dt)[-1])
-    d_kappa, d_omegas = jax.jit(jax.jacrev(final, argnums=(0, 1)))(jnp.asarray(kappa), jnp.asarray(omegas))
-    fwd_kappa = jax.jit(jax.jacfwd(final, argnums=0))(jnp.asarray(kappa), jnp.asarray(omegas))
+    d_kappa, d_omegas = fast_jit(jax.jacrev(final, argnums=(0, 1)))(jnp.asarray(kappa), jnp.asarray(omegas))
+    fwd_kappa = fast_jit(jax.jacfwd(final, argnums=0))(jnp.asarray(kappa), jnp.asarray(omegas))
     np.testing.assert_allclose(np.asarray(fwd_kappa), np.asarray(d_kappa), rtol=1e-12, atol=1e-14)
 
     h = 1e-7
@@ -485,7 +488,7 @@ def test_vmap_matches_loop(rng):
     for b in range(batch):
         single = model.rollout_open_loop(jnp.asarray(q0s[b]), 2.0, omegas, kappas[b], dt)
         np.testing.assert_allclose(batched[b], single, rtol=1e-13, atol=1e-12)
-    jit_batched = jax.jit(jax.vmap(model.rollout_open_loop, in_axes=(0, None, None, 0, None)))(
+    jit_batched = fast_jit(jax.vmap(model.rollout_open_loop, in_axes=(0, None, None, 0, None)))(
         jnp.asarray(q0s), 2.0, omegas, jnp.asarray(kappas), dt
     )
     np.testing.assert_allclose(jit_batched, batched, rtol=1e-13, atol=1e-12)
@@ -529,10 +532,10 @@ def test_float32_smoke(rng):
     )
     _assert_f32_close(model.tip_direction(q32), direction_np(0.8, 0.3))
     # Gradients stay float32 and finite, including at the sinc singularity.
-    grad = jax.jit(jax.grad(lambda k: model.rollout_open_loop(q32, 2.0, omegas32, k, 0.05)[-1, 1]))(jnp.float32(0.002))
+    grad = fast_jit(jax.grad(lambda k: model.rollout_open_loop(q32, 2.0, omegas32, k, 0.05)[-1, 1]))(jnp.float32(0.002))
     assert grad.dtype == np.float32 and np.isfinite(grad)
     args32 = (q32, jnp.float32(2.0), jnp.float32(0.0), jnp.float32(0.0), jnp.float32(0.05))
-    jac = jax.jit(jax.jacrev(model.step, argnums=(0, 2)))(*args32)
+    jac = fast_jit(jax.jacrev(model.step, argnums=(0, 2)))(*args32)
     assert all(j.dtype == np.float32 and np.all(np.isfinite(j)) for j in jac)
 
 

@@ -8,12 +8,15 @@ from scipy import integrate
 from scipy.special import comb
 
 from jneedle import paths
+from _reference import fast_jit  # noqa: E402
 
 ARC = dict(start=[1.0, -2.0, 0.5], tangent=[1.0, 0.2, -0.1], bend=[0.0, 1.0, 0.3], radius=130.0, length=140.0)
 
 
-# Eager JAX dispatches op by op; jitting the geometry keeps the suite fast.
-geometry = jax.jit(lambda path, u: path.geometry(u))
+# Eager JAX dispatches op by op (compiling every primitive anew); jitting the geometry keeps the suite fast.
+geometry = fast_jit(lambda path, u: path.geometry(u))
+point = fast_jit(lambda path, u: path.point(u))
+sample = fast_jit(lambda path, num: path.sample(num), static_argnums=1)
 
 
 def bernstein_derivatives(points, u, order):
@@ -60,7 +63,7 @@ def test_arc_is_circle_of_given_radius():
     n0 = bend - bend.dot(t0) * t0
     n0 /= np.linalg.norm(n0)
     centre = np.array(ARC["start"]) + 130.0 * n0
-    points = np.asarray(arc.sample(50))
+    points = np.asarray(sample(arc, 50))
     np.testing.assert_allclose(np.linalg.norm(points - centre, axis=1), 130.0, atol=1e-10)
     # planar: every point is in the plane through the start spanned by t0, n0.
     np.testing.assert_allclose((points - np.array(ARC["start"])) @ np.cross(t0, n0), 0.0, atol=1e-10)
@@ -80,8 +83,8 @@ def test_helix_curvature_torsion_equal_construction(curvature, torsion):
         assert abs(g.speed - 1) < 1e-12
         assert abs(g.dcurvature_ds) < 1e-12
     t0 = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
-    np.testing.assert_allclose(helix.geometry(0.0).tangent, t0, atol=1e-14)
-    np.testing.assert_allclose(helix.point(0.0), [2.0, 1.0, -1.0], atol=1e-14)
+    np.testing.assert_allclose(geometry(helix, 0.0).tangent, t0, atol=1e-14)
+    np.testing.assert_allclose(point(helix, 0.0), [2.0, 1.0, -1.0], atol=1e-14)
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
@@ -89,16 +92,16 @@ def test_helix_from_axis_matches_paper_scenario_geometry():
     alpha, c = 0.1, 1 / 600
     helix = paths.Helix.from_axis(start=[0.0, 0.0, 0.0], axis=[1.0, 0.0, 0.0], side=[0.0, 1.0, 0.0],
                                   tangent_angle=alpha, curvature=c, length=140.0).check()
-    g0 = helix.geometry(0.0)
+    g0 = geometry(helix, 0.0)
     np.testing.assert_allclose(g0.tangent, [np.cos(alpha), np.sin(alpha), 0.0], atol=1e-14)
     assert abs(helix.torsion - c / np.tan(alpha)) < 1e-15
     # Distance to the helix axis (parallel to x) is the helix radius sin^2(alpha)/c everywhere,
     # and the tangent keeps the angle alpha with the axis.
-    points = np.asarray(helix.sample(200))
+    points = np.asarray(sample(helix, 200))
     radius = np.sin(alpha) ** 2 / c
     # n0 = axis x side = +z: the axis passes through (., 0, radius).
     np.testing.assert_allclose(np.linalg.norm(points[:, 1:] - [0.0, radius], axis=1), radius, atol=1e-10)
-    tangents = np.asarray(jax.vmap(lambda u: helix.geometry(u).tangent)(jnp.linspace(0, 140, 20)))
+    tangents = np.asarray(fast_jit(jax.vmap(lambda u: helix.geometry(u).tangent))(jnp.linspace(0, 140, 20)))
     np.testing.assert_allclose(tangents[:, 0], np.cos(alpha), atol=1e-12)
 
 
@@ -142,11 +145,11 @@ def test_derived_quantities_match_central_differences(kind):
     else:
         pts = CUBIC if kind == "cubic" else QUINTIC
         path, us, h = paths.Bezier(pts), [0.21, 0.64], 1e-5
-    point = lambda u: np.asarray(path.point(u))
+    point_at = lambda u: np.asarray(point(path, u))
     geom = lambda u: geometry(path, u)
     for u in us:
         g = geom(u)
-        dp = _central(point, u, h)
+        dp = _central(point_at, u, h)
         np.testing.assert_allclose(g.speed, np.linalg.norm(dp), rtol=1e-7)
         np.testing.assert_allclose(g.tangent, dp / np.linalg.norm(dp), atol=1e-7)
         # K = dt/ds, dK/ds, dc/ds: differences of the computed lower-order fields, divided by ds/du.
@@ -180,7 +183,7 @@ def test_line_curvature_is_exactly_zero_and_gradients_finite():
         g = line.geometry(u)
         return g.curvature + g.torsion + g.dcurvature_ds + jnp.sum(g.curvature_vector) + jnp.sum(g.tangent)
 
-    grads = jax.jit(jax.grad(total, argnums=(0, 1)))(line, 42.0)
+    grads = fast_jit(jax.grad(total, argnums=(0, 1)))(line, 42.0)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(grads))
 
 
@@ -199,7 +202,7 @@ def test_collinear_bezier_has_zero_curvature_and_finite_everything():
         g = b.geometry(0.3)
         return g.curvature + g.torsion + g.dcurvature_ds + jnp.sum(g.curvature_vector) + jnp.sum(g.dcurvature_vector_ds)
 
-    grad = jax.jit(jax.grad(total))(bezier)
+    grad = fast_jit(jax.grad(total))(bezier)
     assert np.all(np.isfinite(grad.control_points))
 
 
@@ -233,14 +236,14 @@ def test_jit_and_vmap_match_plain_call():
     arcs = paths.Arc(start=jnp.zeros((4, 3)), tangent=jnp.tile(jnp.array([1.0, 0, 0]), (4, 1)),
                      bend=jnp.tile(jnp.array([0.0, 1, 0]), (4, 1)), radius=jnp.array([50.0, 100, 130, 600]),
                      length=jnp.full(4, 140.0))
-    batched = jax.vmap(lambda a: a.geometry(30.0).curvature)(arcs)
+    batched = fast_jit(jax.vmap(lambda a: a.geometry(30.0).curvature))(arcs)
     np.testing.assert_allclose(batched, 1 / np.array([50.0, 100, 130, 600]), rtol=1e-14)
     bezier = paths.Bezier(CUBIC)
     us = jnp.linspace(0, 1, 7)
     plain = np.stack([np.asarray(bezier.geometry(u).torsion) for u in us])
-    np.testing.assert_allclose(jax.jit(jax.vmap(lambda u: bezier.geometry(u).torsion))(us), plain, rtol=1e-13)
+    np.testing.assert_allclose(fast_jit(jax.vmap(lambda u: bezier.geometry(u).torsion))(us), plain, rtol=1e-13)
     # in_axes given as a path of axis numbers works: construction tolerates placeholders.
-    out = jax.vmap(lambda a: a.point(1.0), in_axes=(paths.Arc(0, 0, 0, 0, 0),))(arcs)
+    out = jax.eval_shape(jax.vmap(lambda a: a.point(1.0), in_axes=(paths.Arc(0, 0, 0, 0, 0),)), arcs)
     assert out.shape == (4, 3)
 
 
@@ -257,7 +260,7 @@ def test_float32_smoke():
         for leaf in jax.tree.leaves(g):
             assert leaf.dtype == jnp.float32, type(path).__name__
             assert np.all(np.isfinite(leaf))
-        assert path.arc_length(jnp.asarray(u)).dtype == jnp.float32
+        assert jax.eval_shape(path.arc_length, jnp.asarray(u)).dtype == jnp.float32  # the plain call's dtype
         g64 = jax.tree.map(lambda x: x.astype(np.float64), path)
         np.testing.assert_allclose(g.curvature, geometry(g64, float(u)).curvature, rtol=1e-4)
 
@@ -283,6 +286,22 @@ def test_bad_input_raises_clear_error(make, message):
     assert message in str(info.value)
 
 
+@fast_jit
+def _closed_and_nested(path, us):
+    """Closed-form and nested-jvp derivatives at each of ``us``, and their gradients in the leaves at u = 11.
+
+    One program per path type: called eagerly, every primitive of the nested jvp would compile on its own.
+    """
+    def total(p, method):
+        return sum(jnp.sum(jnp.sin(d)) for d in method(p, 11.0, 3))
+
+    closed = [path.derivatives(u, 3) for u in us]
+    reference = [paths.Path.derivatives(path, u, 3) for u in us]
+    grads = (jax.grad(lambda p: total(p, type(p).derivatives))(path),
+             jax.grad(lambda p: total(p, paths.Path.derivatives))(path))
+    return closed, reference, grads
+
+
 @pytest.mark.parametrize("make", [
     lambda: paths.Line(start=[1.0, -2.0, 0.5], direction=[0.3, 1.0, -0.2], length=40.0),
     lambda: paths.Arc(start=[0.0, 1.0, 0.0], tangent=[1.0, 0.2, 0.0], bend=[0.0, 0.3, 1.0], radius=60.0, length=90.0),
@@ -297,19 +316,14 @@ def test_closed_form_derivatives_match_nested_autodiff(make):
     reference (for a Bezier, that of its de Casteljau point)."""
     path = make()
     scale = float(path.domain[1]) / 40.0  # parameters inside and beyond the domain
-    for u in (0.0, 7.3 * scale, 33.0 * scale):
-        closed = path.derivatives(u, 3)
-        reference = paths.Path.derivatives(path, u, 3)
-        for order, (a, b) in enumerate(zip(closed, reference)):
+    us = (0.0, 7.3 * scale, 33.0 * scale)
+    closed_all, reference_all, (closed_grad, reference_grad) = _closed_and_nested(path, jnp.asarray(us))
+    for k, u in enumerate(us):
+        for order, (a, b) in enumerate(zip(closed_all[k], reference_all[k])):
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15 * 10**order)
         for order in range(3):
-            assert len(path.derivatives(u, order)) == order + 1
-    # Gradients with respect to the path's leaves agree too.
-    def total(p, method):
-        return sum(jnp.sum(jnp.sin(d)) for d in method(p, 11.0, 3))
-
-    closed_grad = jax.grad(lambda p: total(p, type(p).derivatives))(path)  # at u = 11 (beyond a Bezier's domain)
-    reference_grad = jax.grad(lambda p: total(p, paths.Path.derivatives))(path)
+            assert len(jax.eval_shape(lambda: path.derivatives(u, order))) == order + 1
+    # Gradients with respect to the path's leaves agree too (at u = 11, beyond a Bezier's domain).
     for a, b in zip(jax.tree.leaves(closed_grad), jax.tree.leaves(reference_grad)):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-14)
 

@@ -31,10 +31,11 @@ def test_an_unknown_attribute_is_still_an_attribute_error():
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_loaded_scenario_file_runs_and_samples():
     setup = jneedle.load_scenario("examples/scenarios/line_sphere.json")
-    trajectory = setup.run(num_steps=50)
-    np.testing.assert_array_equal(trajectory.state, setup.scenario.run(num_steps=50).state)
+    # Only the states are read: the other rows would only make the rollouts bigger to compile.
+    trajectory = setup.run(num_steps=50, outputs=("state",))
+    np.testing.assert_array_equal(trajectory.state, setup.scenario.run(num_steps=50, outputs=("state",)).state)
     needles = setup.sample(jax.random.key(0), 3)
-    batch = setup.run(q0=needles["q0"], kappa=needles["kappa"], num_steps=50)
+    batch = setup.run(q0=needles["q0"], kappa=needles["kappa"], num_steps=50, outputs=("state",))
     assert batch.state.shape == (3, 51, 5)
 
 
@@ -42,16 +43,16 @@ def test_a_loaded_scenario_file_runs_and_samples():
 def test_scenario_run_batches_over_kappa_alone():
     scenario = scenarios.tuning_scenarios()["two_obstacles"]
     kappas = scenario.kappa * jnp.array([0.9, 1.0, 1.1])
-    batch = scenario.run(kappa=kappas, num_steps=40)
+    batch = scenario.run(kappa=kappas, num_steps=40, outputs=("state",))  # the states are all that is read
     assert batch.state.shape == (3, 41, 5)
-    single = scenario.run(kappa=kappas[2], num_steps=40)
+    single = scenario.run(kappa=kappas[2], num_steps=40, outputs=("state",))
     np.testing.assert_allclose(batch.state[2], single.state, rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_scenario_run_takes_overrides_of_its_own_settings():
     scenario = scenarios.tuning_scenarios()["two_obstacles"]
-    trajectory = scenario.run(num_steps=30, save_every=10)
+    trajectory = scenario.run(num_steps=30, save_every=10, outputs=("state",))
     assert trajectory.state.shape == (4, 5)
 
 

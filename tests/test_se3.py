@@ -12,6 +12,7 @@ import scipy.integrate
 import scipy.linalg
 
 from jneedle import model, se3
+from _reference import fast_jit  # noqa: E402
 
 # Jitted once per module: the tests check values, and op-by-op dispatch would compile every primitive anew.
 EXP_TWIST = jax.jit(se3.exp_twist)
@@ -137,7 +138,7 @@ def test_step_matches_solve_ivp_piecewise_constant_omega(rng):
 def test_velocity_is_the_derivative_of_the_step(rng):
     position, rotation = rng.normal(size=3), random_rotation(rng)
     v, omega, kappa = 1.2, -0.7, 0.03
-    step = jax.jit(jax.jacfwd(lambda t: UNICYCLE_STEP(position, rotation, v, omega, kappa, t)))
+    step = fast_jit(jax.jacfwd(lambda t: UNICYCLE_STEP(position, rotation, v, omega, kappa, t)))
     position_rate, rotation_rate = step(0.0)  # the derivative at dt = 0, on the series branch
     expected = UNICYCLE_VELOCITY(position, rotation, v, omega, kappa)
     np.testing.assert_allclose(position_rate, expected[0], rtol=0, atol=1e-14)
@@ -233,9 +234,10 @@ def flat_weighted_exp(x):
     return weighted_exp(x[:3], x[3:6], x[6])
 
 
-FLAT = jax.jit(flat_weighted_exp)
-FLAT_GRADIENT = jax.jit(jax.grad(flat_weighted_exp))
-FLAT_HESSIAN = jax.jit(jax.hessian(flat_weighted_exp))
+# Called only at the top level (not under check_grads): cheaply compiled.
+FLAT = fast_jit(flat_weighted_exp)
+FLAT_GRADIENT = fast_jit(jax.grad(flat_weighted_exp))
+FLAT_HESSIAN = fast_jit(jax.hessian(flat_weighted_exp))
 
 
 # (w, u, t) at w = 0 and either side of the float64 series switch, and a generic point.
@@ -261,7 +263,7 @@ def test_exp_twist_values_and_gradients_finite_at_and_near_zero(dtype):
 def test_exp_twist_gradient_at_zero_is_the_limit():
     # At w = 0: d rotation / d w_i = t hat(e_i) and d translation / d w = -t^2 hat(u) / 2.
     linear, t = np.array([1.0, 0.3, -0.2]), 0.8
-    rotation_jacobian, translation_jacobian = jax.jit(jax.jacfwd(se3.exp_twist))(jnp.zeros(3), linear, t)
+    rotation_jacobian, translation_jacobian = fast_jit(jax.jacfwd(se3.exp_twist))(jnp.zeros(3), linear, t)
     for i in range(3):
         np.testing.assert_allclose(rotation_jacobian[..., i], t * np.asarray(se3.hat(np.eye(3)[i])), atol=1e-15)
     np.testing.assert_allclose(translation_jacobian, -0.5 * t * t * np.asarray(se3.hat(linear)), atol=1e-15)
@@ -287,7 +289,7 @@ def test_step_jacobian_finite_for_a_straight_insertion(dtype):
         return UNICYCLE_STEP(jnp.zeros(3, dtype), jnp.eye(3, dtype=dtype), *inputs)
 
     inputs = np.array([2.0, 0.0, 0.0, 0.5], dtype)  # v, omega, kappa, dt
-    position_jacobian, rotation_jacobian = jax.jit(jax.jacfwd(step))(inputs)
+    position_jacobian, rotation_jacobian = fast_jit(jax.jacfwd(step))(inputs)
     assert position_jacobian.dtype == dtype and rotation_jacobian.dtype == dtype
     assert np.isfinite(position_jacobian).all() and np.isfinite(rotation_jacobian).all()
     # d p_y / d kappa = v^2 dt^2 / 2: the bend starts at second order in time.
@@ -330,10 +332,10 @@ def test_nan_in_any_input_gives_nan():
 def test_bending_angle_and_its_gradient(rng):
     for phi, theta in [(0.3, 0.0), (1.0, 0.4), (-2.0, 1.2), (0.5, 3.0)]:
         np.testing.assert_allclose(BENDING_ANGLE(ROTATION_MATRIX(phi, theta)), theta, rtol=0, atol=1e-15)
-    gradient = jax.jit(jax.grad(BENDING_ANGLE))(jnp.eye(3))
+    gradient = fast_jit(jax.grad(BENDING_ANGLE))(jnp.eye(3))
     assert np.isfinite(gradient).all()
     # d theta / d theta = 1 away from 0 (through the rotation matrix).
-    np.testing.assert_allclose(jax.jit(jax.grad(lambda th: BENDING_ANGLE(ROTATION_MATRIX(0.7, th))))(0.3), 1.0,
+    np.testing.assert_allclose(fast_jit(jax.grad(lambda th: BENDING_ANGLE(ROTATION_MATRIX(0.7, th))))(0.3), 1.0,
                                rtol=1e-14)
 
 
