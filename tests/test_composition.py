@@ -18,7 +18,8 @@ STEPS = 1500
 
 
 def _run(**parts):
-    return jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=STEPS, save_every=10, **parts)
+    # Every row: rows every 10 periods would compile the loop's body three times (first row, between rows, last).
+    return jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=STEPS, **parts)
 
 
 def test_explicit_default_parts_are_the_implicit_ones_to_the_bit():
@@ -51,7 +52,8 @@ class _BangBang:
 
 
 def test_a_new_controller_part_runs_without_editing_the_rollout():
-    bang = jneedle.simulate(LINE, Q0, _BangBang(kappa_hat=0.0022), kappa=0.002, num_steps=STEPS)
+    bang = jneedle.simulate(LINE, Q0, _BangBang(kappa_hat=0.0022), kappa=0.002, num_steps=STEPS,
+                            outputs=("state", "omega", "active"))
     omega = np.asarray(bang.omega)[np.asarray(bang.active)]
     # Its own law, applied by the loop: only 0 and the limit, and the plant integrates it (phi' = omega).
     assert set(np.unique(omega)) <= {0.0, 5.0} and np.any(omega == 5.0)
@@ -70,10 +72,13 @@ def test_unicycle_plant_open_loop_draws_the_screw_motion_of_its_twist():
     """Constant inputs: the tip traces a helix of curvature kappa and torsion omega / v (Webster et al. 2006)."""
     plant = plants.Unicycle()
     kappa, v, omega, dt = 0.01, 1.0, 0.05, 0.01
+    # One program for the three legs (a fori_loop of a new lambda per leg compiles each).
+    advance = jax.jit(lambda state: jax.lax.fori_loop(0, 1000, lambda _, s: plant.step(s, v, omega, kappa, dt),
+                                                      state))
     state = plant.init(Q0)
     positions = [np.asarray(plant.tip(state)[:3])]
     for _ in range(3):
-        state = jax.lax.fori_loop(0, 1000, lambda _, s: plant.step(s, v, omega, kappa, dt), state)
+        state = advance(state)
         positions.append(np.asarray(plant.tip(state)[:3]))
     # Independent closed form: the helix of curvature k and torsion t, parametrized by arc length s, has
     # radius k / w^2 and rise t / w^2 per radian (w^2 = k^2 + t^2); its chord from s = 0 follows.
@@ -105,16 +110,17 @@ def test_unicycle_and_reduced_plants_agree_without_rotation():
 @pytest.mark.slow
 def test_unicycle_closed_loop_tracks_the_paper_helix_and_its_gradient_is_finite():
     scenario = scenarios.helix()
-    # Every row (save_every = 1): the very program test_duty_cycling and test_sliding_mode run for FL on the
-    # helix, which the session's compilation cache then holds (rows every 50 steps compile a program of their own).
-    trajectory = scenario.run(plant=plants.Unicycle())
+    # Every period, the rows rmse reads: the very program test_duty_cycling and test_sliding_mode run for FL on
+    # the helix (HELIX_ROWS), shared where they run in one process (rows every 50 steps compile their own).
+    trajectory = scenario.run(plant=plants.Unicycle(), outputs=("omega", "distance", "active"))
     assert int(trajectory.status) == jneedle.Status.reached_end
     assert float(jneedle.metrics.rmse(trajectory)) < 0.05  # measured 0.0018 mm (the reduced plant: 0.044)
 
     def loss(k1):
         controller = jneedle.FLController(k1=k1, k2=2.0, kappa_hat=0.0022, saturation="smooth")
         # 100 periods: longer, the saturated loop's exact gradients grow chaotically (on either plant).
-        t = jneedle.simulate(LINE, Q0, controller, kappa=0.002, num_steps=100, plant=plants.Unicycle())
+        t = jneedle.simulate(LINE, Q0, controller, kappa=0.002, num_steps=100, plant=plants.Unicycle(),
+                             outputs=("distance",))
         return jnp.mean(t.distance)
 
     # One compilation for the gradient and the differences' values.
@@ -128,35 +134,47 @@ def test_unicycle_closed_loop_tracks_the_paper_helix_and_its_gradient_is_finite(
 
 def test_unicycle_float32_stays_float32():
     q0 = Q0.astype(jnp.float32)
-    trajectory = jneedle.simulate(LINE, q0, FL, kappa=0.002, num_steps=300, plant=plants.Unicycle())
+    trajectory = jneedle.simulate(LINE, q0, FL, kappa=0.002, num_steps=300, plant=plants.Unicycle(),
+                                  outputs=("state",))
     assert trajectory.state.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(trajectory.state)))
     # The rotation stays a rotation in float32 too (without re-orthonormalization it drifts to 1e-3).
     plant = plants.Unicycle()
-    state = jax.lax.fori_loop(0, 20000, lambda _, s: plant.step(s, jnp.float32(1), jnp.float32(7),
-                                                                jnp.float32(0.002), jnp.float32(0.01)),
-                              plant.init(q0))
-    rotation = plant.pose(state)[1]
-    assert float(jnp.max(jnp.abs(rotation.T @ rotation - jnp.eye(3)))) < 1e-5
+
+    @jax.jit  # one program, not a compile per eager operation
+    def drift(q0):
+        state = jax.lax.fori_loop(0, 20000, lambda _, s: plant.step(s, jnp.float32(1), jnp.float32(7),
+                                                                    jnp.float32(0.002), jnp.float32(0.01)),
+                                  plant.init(q0))
+        rotation = plant.pose(state)[1]
+        return jnp.max(jnp.abs(rotation.T @ rotation - jnp.eye(3)))
+
+    assert float(drift(q0)) < 1e-5
 
 
 def test_a_nan_tip_from_the_unicycle_is_a_nonfinite_status():
     nan_kappa = jax.jit(lambda kappa: jneedle.closed_loop._rollout(
         LINE, Q0, FL, kappa, 1.0, 0.01, jnp.inf, Q0[4], None, None, plants.Unicycle(), sensing.PerfectSensor(),
-        state_estimation.IntegratedCurvature(), num_steps=50, checkpoint=False))
+        state_estimation.IntegratedCurvature(), num_steps=50, checkpoint=False, outputs=()))
     trajectory = nan_kappa(jnp.nan)
     assert int(trajectory.status) == jneedle.Status.nonfinite
     assert se3 is not None
 
 
+_FILTERED_ROWS = ("state", "state_estimate")
+
+
 def _lagged_imaged_filtered_run(noise, tau, factor, position_std):
-    """The lagged, layered unicycle behind imaging with the reduced-model filter: one program for any numbers."""
+    """The lagged, layered unicycle behind imaging with the reduced-model filter: one program for any numbers.
+
+    The rows its tests read only (the others would only enlarge the program).
+    """
     plant = plants.TorsionalLag(plant=plants.Unicycle(curvature_profile=plants.DepthLayers(
         depths=(5.0,), factors=(1.0, factor))), time_constant=tau)
     return jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=200, plant=plant,
                             sensor=sensing.Imaging(period=5, latency=3, noise_std=noise),
                             estimator=jneedle.ExtendedKalman(noise_std=0.1, position_std=position_std),
-                            key=jax.random.key(0))
+                            key=jax.random.key(0), outputs=_FILTERED_ROWS)
 
 
 def test_new_numbers_in_the_parts_never_recompile():
@@ -169,7 +187,8 @@ def test_new_numbers_in_the_parts_never_recompile():
     assert closed_loop._rollout_jit._cache_size() == before
     assert bool(jnp.all(jnp.isfinite(second.state)))
     # A new static choice (the latency buffer's length) is a new program.
-    jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=200, sensor=sensing.Imaging(period=5, latency=4))
+    jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=200, sensor=sensing.Imaging(period=5, latency=4),
+                     outputs=_FILTERED_ROWS)
     assert closed_loop._rollout_jit._cache_size() == before + 1
 
 
@@ -181,7 +200,8 @@ def test_the_ekf_in_the_loop_corrects_a_wrong_initial_theta_that_the_integrated_
     for name, estimator in (("integrated", None), ("ekf", jneedle.ExtendedKalman(noise_std=0.1))):
         runs[name] = jneedle.simulate_batch(
             LINE, jnp.tile(q0, (8, 1)), FL, kappa=0.002, num_steps=2000, theta0_hat=q0[4] + 0.05,
-            sensor=sensing.Imaging(period=5, noise_std=0.1), estimator=estimator, key=jax.random.key(4))
+            sensor=sensing.Imaging(period=5, noise_std=0.1), estimator=estimator, key=jax.random.key(4),
+            outputs=_FILTERED_ROWS)
     error = {name: np.abs(np.asarray(t.state_estimate[:, -1, 4] - t.state[:, -1, 4])) for name, t in runs.items()}
     # theta' = kappa v exactly, so the integrated error is 0.05 + (kappa_hat - kappa) v t = 0.05 + 0.0002 * 20 s.
     np.testing.assert_allclose(error["integrated"], 0.054, atol=1e-9)
@@ -197,7 +217,8 @@ def test_every_estimator_runs_with_either_sensor():
     combinations = ((plants.ReducedBicycle(), sensing.PerfectSensor(), jneedle.ExtendedKalman(noise_std=0.01)),
                     (plants.Unicycle(), sensing.PerfectSensor(), jneedle.UnicycleKalman(noise_std=0.01)))
     runs = [jneedle.simulate(LINE, Q0, FL, kappa=0.002, num_steps=20, plant=plant, sensor=sensor,
-                             estimator=estimator) for plant, sensor, estimator in combinations]
+                             estimator=estimator, outputs=("state_estimate",))
+            for plant, sensor, estimator in combinations]
     # The imaged side with a filter on the 6-DOF needle: the (lagged, layered) unicycle, imaging and
     # ExtendedKalman of test_new_numbers_in_the_parts_never_recompile (its program, compiled once).
     runs.append(_lagged_imaged_filtered_run(0.01, 0.1, 1.2, 1.0))

@@ -1,5 +1,7 @@
 """Gradient estimators against exact gradients: zeroth-order mean, pathwise, the mixed weight and its bias test."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,8 +33,16 @@ def _samples(count, seed=0):
     return 0.1 * jax.random.normal(jax.random.key(seed), (count, 3))
 
 
+# Under jit, as the tuner runs them: one program per call, not a compile per eager operation.
+@jax.jit
 def _exact_mean_gradient(samples):
     return jax.grad(lambda p: jnp.mean(jax.vmap(lambda s: _loss(p, s)[0])(samples)))(_PARAMS)
+
+
+@functools.partial(jax.jit, static_argnames=("estimator", "surrogate", "objective"))
+def _estimate(estimator, surrogate, objective, samples, key, scale=_SCALE):
+    """``estimator.estimate`` of ``_PARAMS``: one program per estimator and functions, shared by the tests."""
+    return estimator.estimate(surrogate, objective, _PARAMS, samples, key, scale)
 
 
 def test_zeroth_order_mean_matches_the_exact_gradient_of_a_quadratic():
@@ -49,19 +59,18 @@ def test_zeroth_order_mean_matches_the_exact_gradient_of_a_quadratic():
 
 def test_zeroth_order_never_moves_a_frozen_leaf():
     scale = {"w": jnp.array([0.1, 0.0]), "s": jnp.asarray(0.0)}
-    gradient, _ = estimators.ZerothOrder(num_pairs=64).estimate(None, _loss, _PARAMS, _samples(4), jax.random.key(0),
-                                                               scale)
+    gradient, _ = _estimate(estimators.ZerothOrder(num_pairs=64), None, _loss, _samples(4), jax.random.key(0), scale)
     assert float(gradient["w"][1]) == 0.0 and float(gradient["s"]) == 0.0
     assert float(gradient["w"][0]) != 0.0
 
 
 def test_pathwise_is_the_exact_mean_gradient_and_its_variance_is_the_sample_variance():
     samples = _samples(16)
-    gradient, info = estimators.Pathwise().estimate(_loss, None, _PARAMS, samples, jax.random.key(0), _SCALE)
+    gradient, info = _estimate(estimators.Pathwise(), _loss, None, samples, jax.random.key(0))
     exact = _exact_mean_gradient(samples)
     for a, b in zip(jax.tree.leaves(gradient), jax.tree.leaves(exact)):
         np.testing.assert_allclose(a, b, rtol=1e-12)
-    per_sample = jax.vmap(jax.grad(lambda p, s: _loss(p, s)[0]), in_axes=(None, 0))(_PARAMS, samples)
+    per_sample = jax.jit(jax.vmap(jax.grad(lambda p, s: _loss(p, s)[0]), in_axes=(None, 0)))(_PARAMS, samples)
     scaled = np.concatenate([np.asarray(per_sample["w"] * _SCALE["w"]), np.asarray(per_sample["s"] * _SCALE["s"])[:, None]],
                             axis=1)
     np.testing.assert_allclose(float(info["variance"]), np.sum(np.var(scaled, axis=0, ddof=1)) / 16, rtol=1e-10)
@@ -71,9 +80,9 @@ def test_pathwise_is_the_exact_mean_gradient_and_its_variance_is_the_sample_vari
 def test_mixed_weights_by_inverse_variance_and_falls_back_when_the_surrogate_fails():
     samples = _samples(16)
     mixed = estimators.Mixed(estimators.ZerothOrder(num_pairs=32))
-    gradient, info = mixed.estimate(_loss, _loss, _PARAMS, samples, jax.random.key(0), _SCALE)
-    first, first_info = estimators.Pathwise().estimate(_loss, None, _PARAMS, samples, jax.random.key(0), _SCALE)
-    zeroth, zeroth_info = mixed.zeroth.estimate(None, _loss, _PARAMS, samples, jax.random.key(0), _SCALE)
+    gradient, info = _estimate(mixed, _loss, _loss, samples, jax.random.key(0))
+    first, first_info = _estimate(estimators.Pathwise(), _loss, None, samples, jax.random.key(0))
+    zeroth, zeroth_info = _estimate(mixed.zeroth, None, _loss, samples, jax.random.key(0))
     v1, v0 = float(first_info["variance"]), float(zeroth_info["variance"])
     alpha = float(info["alpha"])
     np.testing.assert_allclose(alpha, v0 / (v0 + v1), rtol=1e-9)  # the same function: consistent
@@ -84,7 +93,7 @@ def test_mixed_weights_by_inverse_variance_and_falls_back_when_the_surrogate_fai
         value, aux = _loss(params, sample)
         return value + jnp.sqrt(-jnp.abs(params["s"]) - 1.0), aux
 
-    gradient, info = mixed.estimate(broken, _loss, _PARAMS, samples, jax.random.key(0), _SCALE)
+    gradient, info = _estimate(mixed, broken, _loss, samples, jax.random.key(0))
     assert float(info["alpha"]) == 0.0
     for g, b in zip(jax.tree.leaves(gradient), jax.tree.leaves(zeroth)):
         np.testing.assert_allclose(g, b, rtol=1e-12)
@@ -93,7 +102,7 @@ def test_mixed_weights_by_inverse_variance_and_falls_back_when_the_surrogate_fai
         value, aux = _loss(params, sample)
         return value + 100.0 * params["s"], aux
 
-    _, info = mixed.estimate(biased, _loss, _PARAMS, samples, jax.random.key(0), _SCALE)
+    _, info = _estimate(mixed, biased, _loss, samples, jax.random.key(0))
     assert float(info["alpha"]) == 0.0
 
 
@@ -109,8 +118,8 @@ def test_estimator_names_and_bad_settings():
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_a_single_sample_has_no_measured_variance_and_is_not_trusted():
     samples = _samples(1)
-    _, info = estimators.Pathwise().estimate(_loss, None, _PARAMS, samples, jax.random.key(0), _SCALE)
+    _, info = _estimate(estimators.Pathwise(), _loss, None, samples, jax.random.key(0))
     assert float(info["variance"]) == float("inf")
-    _, info = estimators.Mixed(estimators.ZerothOrder(num_pairs=8)).estimate(_loss, _loss, _PARAMS, samples,
-                                                                            jax.random.key(0), _SCALE)
+    _, info = _estimate(estimators.Mixed(estimators.ZerothOrder(num_pairs=8)), _loss, _loss, samples,
+                        jax.random.key(0))
     assert float(info["alpha"]) == 0.0  # the pathwise part, unmeasured, gets no weight

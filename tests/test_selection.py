@@ -79,8 +79,9 @@ def test_a_run_that_only_gets_worse_returns_the_untuned_setup():
     assert selected.gains == pytest.approx({"k1": float(scenario.k1), "k2": float(scenario.k2)})
     if state.best_step == -1:
         assert selected.path is scenario.path
-        before, _ = tuning.evaluate(problem, tuning.untuned_setup(problem), jax.random.key(2), 8)
-        after, _ = tuning.evaluate(problem, selected, jax.random.key(2), 8)
+        # The needles and rows of test_evaluate_thins_the_rows_it_keeps_and_nothing_else: its program, compiled once.
+        before, _ = tuning.evaluate(problem, tuning.untuned_setup(problem), jax.random.key(2), 3, keep_every=5)
+        after, _ = tuning.evaluate(problem, selected, jax.random.key(2), 3, keep_every=5)
         np.testing.assert_array_equal(after.objective, before.objective)
 
 
@@ -121,12 +122,17 @@ def test_straight_planning_start_leaves_along_the_heading_and_ends_at_the_target
         np.testing.assert_allclose(np.linalg.norm(np.cross(offset, segment)), 0.0, atol=1e-9)
 
 
+# Jitted: one program per path kind, not a compile per eager operation (72 of them for the penalty).
+_sample = jax.jit(lambda path: path.sample(4001))
+_reach_penalty = jax.jit(objectives.reach_penalty)
+
+
 def _assert_start_is_hard_and_detour_clear(problem, straight_gap):
     """1 to 3 spheres, each within ``straight_gap`` mm of the straight start, each cleared by the detour."""
     scenario = problem.scenario
     assert 1 <= len(scenario.obstacles) <= 3
-    straight = np.asarray(scenario.path.sample(4001))
-    detour = np.asarray(problem.detour.sample(4001))
+    straight = np.asarray(_sample(scenario.path))
+    detour = np.asarray(_sample(problem.detour))
     for sphere in scenario.obstacles:
         centre, radius = np.asarray(sphere.center), float(sphere.radius)
         assert np.min(np.linalg.norm(straight - centre, axis=1)) - radius <= straight_gap + 1e-9
@@ -143,7 +149,7 @@ def test_planning_problems_are_hard_for_the_straight_start_and_have_a_feasible_d
     assert tuning.infeasibility(tuner, problem.detour) is None
     # the detour is within the tuner's reach constraint, margin included
     kappa_min = tuning.kappa_range(scenario, tuner.uncertainty)[0]
-    assert float(objectives.reach_penalty(problem.detour, scenario.q0, kappa_min, margin=0.1)) < 1e-20  # round-off at the entry
+    assert float(_reach_penalty(problem.detour, scenario.q0, kappa_min, margin=0.1)) < 1e-20  # round-off at the entry
     again = planning.planning_problem(seed)
     np.testing.assert_array_equal(np.asarray(again.detour.control_points), np.asarray(problem.detour.control_points))
 
@@ -200,11 +206,12 @@ def test_a_non_finite_gradient_skips_its_step_instead_of_poisoning_adam():
     optimizer = tuning.make_optimizer("both")
     params = {"gains": {"log_k1": jnp.asarray(1.0), "log_k2": jnp.asarray(2.0)}, "path": jnp.ones((3, 3))}
     state = optimizer.init(params)
+    update = jax.jit(optimizer.update)  # as the tuner runs it; one program for both steps
     bad = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params)
-    updates, state = optimizer.update(bad, state, params)
+    updates, state = update(bad, state, params)
     assert all(float(jnp.max(jnp.abs(u))) == 0.0 for u in jax.tree.leaves(updates))
     good = jax.tree.map(jnp.ones_like, params)
-    updates, state = optimizer.update(good, state, params)
+    updates, state = update(good, state, params)
     assert all(np.all(np.isfinite(u)) and float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(updates))
     assert int(state.total_notfinite) == 1
 

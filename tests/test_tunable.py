@@ -136,10 +136,14 @@ def test_surrogate_gradient_matches_central_differences(controller):
 
 @pytest.mark.slow
 def test_cli_tunes_duty_cycling_and_refuses_to_resume_it_as_another_law(tmp_path, capsys):
+    from jneedle import scenario_file
     from jneedle.cli import tune
 
     data = json.loads(open("examples/scenarios/obstacle.json").read())
-    data.update(num_steps=300, name="short")
+    # The arc as the tuner's Bezier: the untuned setup and the candidates then share the validation and the
+    # test programs (an arc path compiles a pair of its own); the law, not the path's kind, is under test.
+    arc = scenario_file.load_scenario("examples/scenarios/obstacle.json").scenario.path
+    data.update(num_steps=300, name="short", path=scenario_file.path_to_dict(tuning.bezier_from_path(arc)))
     scenario = tmp_path / "short.json"
     scenario.write_text(json.dumps(data))
     out = tmp_path / "run"
