@@ -84,8 +84,10 @@ def test_the_controller_with_a_pinned_alpha_bends_at_kappa_one_minus_alpha_in_an
     controller = _Pinned(kappa_hat=KAPPA, omega_max=FAST, cycle_steps=200, pinned_alpha=jnp.asarray(alphas))
     path = jneedle.Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=200.0)
     q0 = jnp.tile(jnp.array([0.0, 0.0, 0.0, 0.3, 0.05]), (4, 1))
-    runs = jneedle.simulate_batch(path, q0, controller, kappa=KAPPA, num_steps=12_000, plant=UNICYCLE)
-    assert np.all(np.asarray(runs.status) == jneedle.Status.ok)
+    runs = jneedle.simulate_batch(path, q0, controller, kappa=KAPPA, num_steps=12_000, plant=UNICYCLE,
+                                  outputs=("state", "omega"))
+    runs = jax.tree.map(np.asarray, runs)  # sliced in NumPy: no small program per slice
+    assert np.all(runs.status == jneedle.Status.ok)
     phase = np.arange(12_000) % 200
     for i, alpha in enumerate(alphas):
         curvature, _ = _circle_curvature(np.asarray(runs.state[i, ::200, :3]))  # once per cycle
@@ -153,8 +155,10 @@ def test_straight_line_from_an_offset_start_converges_on_the_unicycle_and_fl_doe
     q0 = jnp.array([0.0, 1.0, 1.0, 0.0, 0.05])  # 1.41 mm off, heading 0.05 rad away from the line in y
     controller = DutyCycling(kappa_hat=KAPPA_HAT)
     duty = jneedle.simulate(LINE, q0, controller, kappa=KAPPA, num_steps=STEPS, plant=UNICYCLE)
+    # The duty-cycling run shares the file's all-rows program; FL keeps the rows of test_sliding_mode's FL run
+    # (its program, where both files run in one process).
     fl = jneedle.simulate(LINE, q0, jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=KAPPA_HAT), kappa=KAPPA,
-                          num_steps=STEPS, plant=UNICYCLE)
+                          num_steps=STEPS, plant=UNICYCLE, outputs=("state", "omega", "s", "distance", "active"))
     assert int(duty.status) == jneedle.Status.reached_end
     depth, distance = np.asarray(duty.state[:, 0]), np.asarray(duty.distance)
     late = np.asarray(duty.active) & (depth >= 100.0)
@@ -175,8 +179,9 @@ def test_paper_helix_on_the_unicycle_against_fl():
     scenario = scenarios.helix()
     controller = DutyCycling(kappa_hat=scenario.kappa_hat)
     # save_every = 1: the total rotation needs every period (FL reverses between saved rows).
-    duty = scenario.run(controller=controller, plant=UNICYCLE)
-    fl = scenario.run(plant=UNICYCLE)
+    rows = ("omega", "distance", "active")  # as in test_sliding_mode's helix runs (one FL program for both)
+    duty = scenario.run(controller=controller, plant=UNICYCLE, outputs=rows)
+    fl = scenario.run(plant=UNICYCLE, outputs=rows)
     assert int(duty.status) == jneedle.Status.reached_end
     rmse, target = float(metrics.rmse(duty)), float(metrics.target_error(duty, scenario.target))
     # The quantization band of the straight case plus the standing error of the 10 % curvature error,
@@ -197,17 +202,18 @@ def test_paper_helix_on_the_unicycle_against_fl():
 def test_soft_round_is_continuous_exact_at_integers_and_tends_to_round():
     x = jnp.linspace(-2.0, 3.0, 5001)
     slopes = jax.jit(jax.vmap(jax.grad(soft_round), (0, None)))
+    rounded = jax.jit(soft_round)  # as in the loop; one program per shape, not one per eager operation
     for width in (0.01, 0.1, 1.0):
-        y = soft_round(x, width)
+        y = rounded(x, width)
         assert np.all(np.diff(np.asarray(y)) >= -1e-12) and np.all(np.asarray(y) <= np.asarray(x) + 0.5 + 1e-12)
-        np.testing.assert_allclose(soft_round(jnp.arange(-2.0, 4.0), width), np.arange(-2.0, 4.0), atol=1e-12)
+        np.testing.assert_allclose(rounded(jnp.arange(-2.0, 4.0), width), np.arange(-2.0, 4.0), atol=1e-12)
         assert np.max(np.abs(np.diff(np.asarray(y)))) < 0.001 / width + 1e-3  # no jumps: slope <= 1/(4 w)
         assert np.all(np.isfinite(slopes(x, width)))
     off_half = np.abs(np.asarray(x) - np.floor(np.asarray(x)) - 0.5) > 0.1
     # The logistic's tail at 0.1 from the half-integer: exp(-0.1 / 0.01) ~ 4.5e-5.
-    np.testing.assert_allclose(np.asarray(soft_round(x, 0.01))[off_half], np.round(np.asarray(x))[off_half],
+    np.testing.assert_allclose(np.asarray(rounded(x, 0.01))[off_half], np.round(np.asarray(x))[off_half],
                                atol=1e-4)
-    assert np.isnan(soft_round(jnp.nan, 0.1))
+    assert np.isnan(rounded(jnp.nan, 0.1))
 
 
 @pytest.mark.slow
@@ -216,7 +222,8 @@ def test_smooth_version_gradient_matches_central_differences():
         controller = DutyCycling(kappa_hat=KAPPA_HAT, gain=gains[0], lookahead=gains[1], heading_gain=gains[2],
                                  switching="smooth")
         # 3 cycles from Q_NEAR, where the law is not saturated (the turns are soft, the gains act on them).
-        trajectory = jneedle.simulate(LINE, Q_NEAR, controller, kappa=KAPPA, num_steps=600, plant=UNICYCLE)
+        trajectory = jneedle.simulate(LINE, Q_NEAR, controller, kappa=KAPPA, num_steps=600, plant=UNICYCLE,
+                                      outputs=("distance",))
         return jnp.mean(trajectory.distance**2)
 
     # One compilation for the gradient and the differences' values.
@@ -250,7 +257,8 @@ def test_a_nan_mid_cycle_in_the_loop_under_jit_stops_it_as_nonfinite():
     controller = DutyCycling(kappa_hat=KAPPA_HAT)
     noise = jnp.zeros((401, 3)).at[257, 1].set(jnp.nan)  # period 57 of the second cycle
     trajectory = jax.jit(lambda noise: jneedle.simulate(LINE, Q_NEAR, controller, kappa=KAPPA, num_steps=400,
-                                                        position_noise=noise, plant=UNICYCLE))(noise)
+                                                        position_noise=noise, plant=UNICYCLE,
+                                                        outputs=("state", "active")))(noise)
     assert int(trajectory.status) == jneedle.Status.nonfinite
     active = np.asarray(trajectory.active)
     assert active[256] and not active[258:].any()
@@ -292,8 +300,10 @@ def test_the_loop_refuses_an_invalid_controller_before_tracing():
 
 def test_float32_runs_and_follows_the_float64_run():
     controller = DutyCycling(kappa_hat=KAPPA_HAT)
-    runs = [jneedle.simulate(LINE, Q_NEAR.astype(dtype), controller, kappa=KAPPA, num_steps=STEPS, plant=UNICYCLE)
-            for dtype in (jnp.float32, jnp.float64)]
+    # float64: the file's shared all-rows program; float32: its own, with the rows read only.
+    runs = [jneedle.simulate(LINE, Q_NEAR.astype(dtype), controller, kappa=KAPPA, num_steps=STEPS, plant=UNICYCLE,
+                             outputs=outputs)
+            for dtype, outputs in ((jnp.float32, ("state", "omega", "distance")), (jnp.float64, None))]
     assert runs[0].state.dtype == jnp.float32 and runs[0].omega.dtype == jnp.float32
     assert int(runs[0].status) == int(runs[1].status)
     assert int(runs[0].status) == jneedle.Status.reached_end
@@ -306,6 +316,7 @@ def test_vmap_over_needles_equals_single_runs():
     starts = jnp.stack([Q_NEAR, Q_NEAR.at[1].set(0.3), Q_NEAR.at[2].set(-0.2).at[4].set(0.01)])
     batch = jneedle.simulate_batch(LINE, starts, controller, kappa=jnp.array([KAPPA, 0.0019, 0.0021]),
                                    num_steps=STEPS, plant=UNICYCLE)
+    batch = jax.tree.map(np.asarray, batch)  # indexed in NumPy: no small program per field
     for i, kappa in enumerate((KAPPA, 0.0019, 0.0021)):
         single = jneedle.simulate(LINE, starts[i], controller, kappa=kappa, num_steps=STEPS, plant=UNICYCLE)
         for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(jax.tree.map(lambda x: x[i], batch))):
@@ -315,7 +326,7 @@ def test_vmap_over_needles_equals_single_runs():
 def test_runs_on_the_reduced_plant():
     """The reduced model cannot lower its curvature by spinning (module docstring): it runs, and tracks worse."""
     reduced = jneedle.simulate(LINE, Q_NEAR, DutyCycling(kappa_hat=KAPPA_HAT), kappa=KAPPA, num_steps=STEPS,
-                               plant=plants.ReducedBicycle())
+                               plant=plants.ReducedBicycle(), outputs=("state", "distance"))
     assert int(reduced.status) == jneedle.Status.reached_end
     assert np.all(np.isfinite(np.asarray(reduced.state)))
     # Measured: at most 0.271 mm off (RMSE 0.102), where the unicycle stays within 0.060 mm (RMSE 0.012).

@@ -31,6 +31,8 @@ KAPPA, V, DT = OBSTACLE.kappa, OBSTACLE.v, OBSTACLE.dt
 Q0_OFF = jnp.asarray(OBSTACLE.q0).at[2].set(0.5)  # 0.5 mm off the arc's plane
 SHORT = 400  # 4 mm of insertion; the tip passes x = 1.5 mm near period 180
 BOUNDARY = 1.5  # mm, the layer boundary of the closed-loop runs
+# The rows the closed-loop tests read: the shared rollouts compile only these (smaller programs than all rows).
+ROWS = ("time", "state", "state_estimate", "omega", "distance", "u")
 
 
 def _np(tree):
@@ -39,7 +41,8 @@ def _np(tree):
 
 def _run(plant=None, q0=Q0_OFF, controller=None, kappa=KAPPA, **kwargs):
     controller = OBSTACLE.controller() if controller is None else controller
-    return _np(simulate(PATH, q0, controller, kappa=kappa, num_steps=SHORT, v=V, dt=DT, plant=plant, **kwargs))
+    return _np(simulate(PATH, q0, controller, kappa=kappa, num_steps=SHORT, v=V, dt=DT, plant=plant, outputs=ROWS,
+                        **kwargs))
 
 
 def _combined(tau=0.05, factor=1.4, depth=BOUNDARY, dead_time_steps=2):
@@ -220,7 +223,7 @@ def test_per_needle_options_in_a_batch_equal_single_runs():
     factor = jnp.array([0.5, 1.4, 2.0])
     q0 = jnp.tile(Q0_OFF, (3, 1))
     batch = _np(simulate_batch(PATH, q0, OBSTACLE.controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                               plant=_combined(tau=tau, factor=factor, depth=depth)))
+                               plant=_combined(tau=tau, factor=factor, depth=depth), outputs=("state", "omega")))
     finals = []
     for i in range(3):
         single = _run(_combined(tau=float(tau[i]), factor=float(factor[i]), depth=float(depth[i])))
@@ -271,15 +274,16 @@ def test_gradients_in_time_constant_and_layer_factor_match_finite_differences():
     def loss(parameters):
         tau, factor = parameters
         trajectory = simulate(PATH, Q0_OFF, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                              plant=_combined(tau=tau, factor=factor))
+                              plant=_combined(tau=tau, factor=factor), outputs=("distance",))
         return jnp.mean(trajectory.distance)
 
-    point = jnp.array([0.05, 1.4])
+    point = np.array([0.05, 1.4])  # NumPy points: no eager programs for the shifted ones
     value, gradient = loss(point)
     assert np.isfinite(value) and np.all(np.isfinite(gradient)) and np.all(gradient != 0), gradient
     # measured: d/dtau 0.0594 and d/dfactor 1.50e-5 (the factor acts beyond x = 1.5 mm only), both within 3e-7
     for i in range(2):
-        step = jnp.zeros(2).at[i].set(1e-5)
+        step = np.zeros(2)
+        step[i] = 1e-5
         difference = (loss(point + step)[0] - loss(point - step)[0]) / 2e-5
         np.testing.assert_allclose(gradient[i], difference, rtol=1e-5, err_msg=("time_constant", "factor")[i])
 

@@ -35,6 +35,12 @@ ALPHA0 = 2.025  # rad, initial angle from the bevel to the direction of the path
 DT, V = 0.01, 1.0
 STEPS = 15_000  # 150 mm
 TOLERANCE = 0.1
+# The rows the closed-form tests read: a rollout compiles only these (a smaller program than all rows).
+ROWS = ("state", "state_estimate", "omega", "s", "distance", "active")
+# FL's rows: also those of test_duty_cycling's FL run on the unicycle, so that one program serves both files
+# when they run in one process (the rollouts differ in leaves only).
+FL_ROWS = ("state", "omega", "s", "distance", "active")
+HELIX_ROWS = ("omega", "distance", "active")  # the same in test_duty_cycling's helix runs
 # The batch of 6-DOF needles from one start: (lookahead mm, omega_max rad/s).
 SETTINGS = ((20.0, 10.0), (20.0, 5.0), (5.0, 10.0))
 
@@ -54,7 +60,8 @@ def _unicycle_runs():
     lookahead, omega_max = (jnp.array(values) for values in zip(*SETTINGS))
     controller = SlidingMode(kappa_hat=KAPPA, lookahead=lookahead, omega_max=omega_max, tolerance=TOLERANCE)
     runs = jneedle.simulate_batch(line, jnp.tile(q0, (len(SETTINGS), 1)), controller, kappa=KAPPA, num_steps=STEPS,
-                                  plant=plants.Unicycle())
+                                  plant=plants.Unicycle(), outputs=ROWS)
+    runs = jax.tree.map(np.asarray, runs)  # indexed in NumPy: no small programs per row slice
     return [jax.tree.map(lambda x: x[i], runs) for i in range(len(SETTINGS))]
 
 
@@ -62,12 +69,12 @@ def _unicycle_runs():
 def _fl_run():
     line, q0, _, _ = _start()
     return jneedle.simulate(line, q0, jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=KAPPA), kappa=KAPPA,
-                            num_steps=STEPS, plant=plants.Unicycle())
+                            num_steps=STEPS, plant=plants.Unicycle(), outputs=FL_ROWS)
 
 
-def _headings(trajectory):
+@jax.jit  # one program for all the runs, not an eager compile per operation
+def _headings(q_hat):
     """The controller's tip directions: the chord from the last imaged position (the model's in row 0)."""
-    q_hat = trajectory.state_estimate
     first = rotation_matrix(q_hat[0, 3], q_hat[0, 4])[:, 0]
     return jnp.concatenate([first[None], jax.vmap(safe_normalize)(q_hat[1:, :3] - q_hat[:-1, :3])])
 
@@ -77,7 +84,7 @@ def _planar(trajectory, lookahead):
     _, _, direction, offset_direction = _start()
     positions = np.asarray(trajectory.state[:, :3])
     y = (positions - np.outer(positions @ direction, direction)) @ offset_direction
-    psi = np.asarray(_headings(trajectory)) @ offset_direction
+    psi = np.asarray(_headings(trajectory.state_estimate)) @ offset_direction
     return np.asarray(trajectory.s), np.asarray(trajectory.distance), y, y + lookahead * psi
 
 
@@ -211,7 +218,8 @@ def test_reduced_plant_converges_faster_than_any_real_needle_can():
     """
     line = jneedle.Line(start=[0.0, 0.0, 0.0], direction=[1.0, 0.0, 0.0], length=130.0)
     q0 = jnp.array([0.0, OFFSET, 0.0, 0.3, 0.05])  # heading 0.05 rad away from the line
-    trajectory = jneedle.simulate(line, q0, SlidingMode(kappa_hat=0.0022), kappa=KAPPA, num_steps=6000)
+    trajectory = jneedle.simulate(line, q0, SlidingMode(kappa_hat=0.0022), kappa=KAPPA, num_steps=6000,
+                                  outputs=("s", "distance"))
     assert int(trajectory.status) == jneedle.Status.ok
     s, distance = np.asarray(trajectory.s), np.asarray(trajectory.distance)
     at_10 = int(np.argmin(np.abs(s - 10)))
@@ -228,15 +236,24 @@ Q0_X = jnp.array([0.0, 1.0, 0.2, 2.5, 0.05])
 def _loss(parameters, switching):
     lookahead, tolerance, kappa_hat = parameters
     controller = SlidingMode(kappa_hat=kappa_hat, lookahead=lookahead, tolerance=tolerance, switching=switching)
-    trajectory = jneedle.simulate(LINE_X, Q0_X, controller, kappa=KAPPA, num_steps=300, plant=plants.Unicycle())
+    trajectory = jneedle.simulate(LINE_X, Q0_X, controller, kappa=KAPPA, num_steps=300, plant=plants.Unicycle(),
+                                  outputs=("distance",))
     return jnp.mean(trajectory.distance)
 
 
 @functools.partial(jax.jit, static_argnames="switching")
 def _losses_and_gradient(points, switching):
-    """The loss at each row of ``points`` and its gradient at the first (forward mode): one compile."""
+    """The loss at each row of ``points`` and its gradient at the first (forward mode): one compile.
+
+    ``jax.jacfwd`` written out, the jvps of the first point along the unit vectors, in one vmap with the other
+    points (zero tangents): a single batched rollout to compile, not one for the values and one for the jvps.
+    """
     loss = functools.partial(_loss, switching=switching)
-    return jax.vmap(loss)(points), jax.jacfwd(loss)(points[0])
+    n, extra = points.shape[1], len(points) - 1
+    primals = jnp.concatenate([jnp.tile(points[:1], (n, 1)), points[1:]])
+    tangents = jnp.concatenate([jnp.eye(n, dtype=points.dtype), jnp.zeros((extra, n), points.dtype)])
+    values, derivatives = jax.vmap(lambda point, tangent: jax.jvp(loss, (point,), (tangent,)))(primals, tangents)
+    return jnp.concatenate([values[:1], values[n:]]), derivatives[:n]
 
 
 @pytest.mark.slow
@@ -340,7 +357,7 @@ def test_a_nan_frame_under_jit_stops_the_loop_as_nonfinite():
     @jax.jit
     def run(noise):
         return jneedle.simulate(LINE_X, Q0_X, controller, kappa=KAPPA, num_steps=200, position_noise=noise,
-                                plant=plants.Unicycle())
+                                plant=plants.Unicycle(), outputs=("omega", "active"))
 
     trajectory = run(noise)
     assert int(trajectory.status) == jneedle.Status.nonfinite
@@ -382,6 +399,8 @@ def test_check_accepts_batched_leaves_and_returns_self():
 
 
 SHORT = 500
+# The rows the short-run tests compare (the batch test's list): the single and batched programs keep only these.
+SHORT_ROWS = ("state", "omega", "distance", "u", "z3", "a11", "active")
 
 
 @functools.lru_cache(maxsize=None)
@@ -391,7 +410,8 @@ def _short_run(dtype, lookahead=5.0, start=0, tolerance=TOLERANCE):
     if start < 0:
         line, q0, _, _ = _start()
     controller = SlidingMode(kappa_hat=KAPPA, lookahead=lookahead, tolerance=tolerance)
-    return jneedle.simulate(line, q0.astype(dtype), controller, kappa=KAPPA, num_steps=SHORT, plant=plants.Unicycle())
+    return jneedle.simulate(line, q0.astype(dtype), controller, kappa=KAPPA, num_steps=SHORT, plant=plants.Unicycle(),
+                            outputs=SHORT_ROWS)
 
 
 def test_a_band_narrower_than_one_period_of_turn_is_stepped_across_forever():
@@ -418,10 +438,11 @@ def test_a_vmapped_batch_equals_single_runs():
     starts = jnp.stack([Q0_X, Q0_X.at[1].set(0.5), Q0_X.at[3].set(-1.0)])
     lookaheads = (5.0, 8.0, 12.0)
     controller = SlidingMode(kappa_hat=KAPPA, lookahead=jnp.array(lookaheads))
-    batch = jneedle.simulate_batch(LINE_X, starts, controller, kappa=KAPPA, num_steps=SHORT, plant=plants.Unicycle())
+    batch = jneedle.simulate_batch(LINE_X, starts, controller, kappa=KAPPA, num_steps=SHORT, plant=plants.Unicycle(),
+                                   outputs=SHORT_ROWS)
     for i in range(3):
         single = _short_run(jnp.float64, lookaheads[i], i)
-        for name in ("state", "omega", "distance", "u", "z3", "a11", "active", "status"):
+        for name in (*SHORT_ROWS, "status"):
             np.testing.assert_allclose(np.asarray(getattr(batch, name))[i], np.asarray(getattr(single, name)),
                                        rtol=1e-12, atol=1e-12, err_msg=name)
 
@@ -446,9 +467,10 @@ def test_paper_helix_on_the_6dof_needle_against_fl():
     scenario = scenarios.helix()
     figures = {}
     for name, controller in (("smc", SlidingMode(kappa_hat=scenario.kappa_hat)), ("fl", None)):
-        trajectory = scenario.run(controller=controller, plant=plants.Unicycle())
+        trajectory = scenario.run(controller=controller, plant=plants.Unicycle(), outputs=HELIX_ROWS)
+        trajectory = jax.tree.map(np.asarray, trajectory)  # sliced in NumPy: no small program per field
         assert int(trajectory.status) == jneedle.Status.reached_end
-        every_50 = jax.tree.map(lambda x: x[::50] if jnp.ndim(x) else x, trajectory)
+        every_50 = jax.tree.map(lambda x: x[::50] if np.ndim(x) else x, trajectory)
         figures[name] = (float(jneedle.metrics.rmse(every_50)),
                          float(jneedle.metrics.target_error(trajectory, scenario.target)), _turns(trajectory))
     (smc_rmse, smc_target, smc_turns), (fl_rmse, fl_target, fl_turns) = figures["smc"], figures["fl"]
