@@ -244,7 +244,14 @@ def rollout_open_loop(
         )
     _check_scalars("rollout_open_loop", dtype, kappa=kappa, dt=dt)
     _validate.check_positive("dt", dt, "rollout_open_loop", "s")
-    kappa, dt = jnp.asarray(kappa, dtype), jnp.asarray(dt, dtype)
+    return _scan_open_loop(q0, speeds, omegas, jnp.asarray(kappa, dtype), jnp.asarray(dt, dtype))
+
+
+@jax.jit
+def _scan_open_loop(q0: jax.Array, speeds: jax.Array, omegas: jax.Array, kappa: jax.Array,
+                    dt: jax.Array) -> jax.Array:
+    """:func:`rollout_open_loop` after its checks: one compiled program per horizon and dtype (called eagerly,
+    a scan over a closure compiled again for every new ``kappa``, ``v`` or ``dt``)."""
 
     def body(carry, inputs):
         q_next, compensation = compensated_step(*carry, inputs[0], inputs[1], kappa, dt)
