@@ -350,6 +350,7 @@ def _rollout(ekf, images, phis, omegas, fresh, ages, theta0_hat, kappa_hat):
     return jax.lax.scan(body, state, (images, phis, omegas, fresh, ages))
 
 
+@functools.lru_cache(maxsize=None)  # the 500-step inputs serve two tests: one eager generation
 def _inputs(steps, dtype=jnp.float64, seed=5):
     """Images of one needle's true run (noise 0.1 mm), fresh every 3rd period, 1 period late."""
     omegas = np.repeat(np.random.default_rng(seed).uniform(-1.5, 1.5, -(-steps // BLOCK)), BLOCK)[:steps]
@@ -412,17 +413,21 @@ def test_jit_and_vmap_give_the_eager_numbers():
         state = FILTER.advance(state, q_hat, v=V, omega=omega, dt=DT, kappa_hat=KAPPA)
         eager.append(q_hat)
     eager = np.array(eager)
-    final, rows = jax.jit(_rollout)(FILTER, *inputs, 0.3, KAPPA)
+    rollout = jax.jit(_rollout)
+    # The filter's figures and theta0_hat as float64 scalars, not Python floats (weakly typed, a separate
+    # program): the same values, and the program the one-at-a-time runs below reuse.
+    final, rows = rollout(jax.tree.map(np.float64, FILTER), *inputs, np.float64(0.3), KAPPA)
     np.testing.assert_allclose(rows, eager, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(final.cov, state.cov, rtol=1e-13, atol=1e-16)
-    # A batch of three needles (different filters and priors too) against one at a time.
-    batch = tuple(jnp.stack([x, x, x]) for x in inputs)
-    batch = (batch[0] + jnp.array([0.0, 0.05, -0.05])[:, None, None],) + batch[1:]
-    filters = jax.tree.map(lambda x: jnp.asarray([x, 1.5 * x, 0.7 * x]), FILTER)
-    theta0_hats = jnp.array([0.3, 0.32, 0.28])
+    # A batch of three needles (different filters and priors too) against one at a time; built and sliced in
+    # NumPy (eager JAX slices compile a program per shape).
+    batch = tuple(np.stack([x, x, x]) for x in inputs)
+    batch = (batch[0] + np.array([0.0, 0.05, -0.05])[:, None, None],) + batch[1:]
+    filters = jax.tree.map(lambda x: np.asarray([x, 1.5 * x, 0.7 * x]), FILTER)
+    theta0_hats = np.array([0.3, 0.32, 0.28])
     _, batched = jax.jit(jax.vmap(_rollout, in_axes=(0, 0, 0, 0, 0, 0, 0, None)))(filters, *batch, theta0_hats,
                                                                                    KAPPA)
     for i in range(3):
         one = jax.tree.map(lambda x: x[i], filters)
-        _, rows = jax.jit(_rollout)(one, *(x[i] for x in batch), theta0_hats[i], KAPPA)
+        _, rows = rollout(one, *(x[i] for x in batch), theta0_hats[i], KAPPA)
         np.testing.assert_allclose(batched[i], rows, rtol=1e-13, atol=1e-13)

@@ -39,6 +39,12 @@ SHORT = 400  # 4 mm of insertion
 # ----------------------------------------------------------------------------- helpers
 
 
+#: Periods of every ``_frames`` run below (the PerfectSensor's aside): ``n`` and the sensor's period and latency
+#: are static, so the tests share a few configurations at one length, each compiled once (noise and dropout
+#: are traced leaves); the noise statistics need this many frames, and the others' runs take milliseconds.
+FRAMES = 20_000
+
+
 @functools.partial(jax.jit, static_argnames="n")
 def _frames(sensor, key, n):
     """The frames of ``sensor`` over periods 0..n-1 for the tip at p(k) = (k, 0, 0): (positions, ages, fresh)."""
@@ -68,6 +74,14 @@ def _controller(**overrides):
     return OBSTACLE.controller(**overrides)
 
 
+@jax.jit
+def _imaged(path, q0, controller, noise_std, key):
+    """One needle imaged every 5th period, 10 late, with a traced noise_std: one program for two tests below."""
+    return simulate(path, q0, controller, kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
+                    sensor=Imaging(period=5, latency=10, noise_std=noise_std), key=key,
+                    outputs=("state", "state_estimate", "active"))  # the rows they read: a smaller program
+
+
 def _np(tree):
     return jax.tree.map(np.asarray, tree)
 
@@ -77,7 +91,7 @@ def _np(tree):
 
 @pytest.mark.parametrize("period, latency", [(1, 0), (5, 10), (3, 0), (1, 7), (4, 2)])
 def test_frame_is_the_newest_image_at_or_before_k_minus_latency(period, latency):
-    n = 60
+    n = FRAMES
     positions, ages, fresh = _np(_frames(Imaging(period=period, latency=latency), jax.random.key(0), n))
     taken, age, new = _reference_schedule(period, latency, n)
     np.testing.assert_array_equal(positions[:, 0], taken)  # x of p(k) is k: the period the image was taken in
@@ -100,11 +114,8 @@ def test_perfect_sensor_reads_every_period_without_delay():
 # ----------------------------------------------------------------------------- 2. noise
 
 
-NOISE_FRAMES = 20_000
-
-
 def test_noise_is_zero_mean_with_the_given_std_per_axis_and_white():
-    sigma, n = 0.3, NOISE_FRAMES
+    sigma, n = 0.3, FRAMES
     positions, _, _ = _np(_frames(Imaging(noise_std=sigma), jax.random.key(7), n))
     error = positions - np.stack([np.arange(n), np.zeros(n), np.zeros(n)], axis=1)
     # mean: 5 standard errors; std: the sample std's standard error is sigma / sqrt(2 n)
@@ -121,14 +132,14 @@ def test_noise_is_zero_mean_with_the_given_std_per_axis_and_white():
 
 
 def test_noise_is_deterministic_given_the_key_and_differs_with_it():
-    sensor = Imaging(noise_std=0.3, period=2, latency=3)
-    first = _np(_frames(sensor, jax.random.key(3), 50))
-    again = _np(_frames(sensor, jax.random.key(3), 50))
-    other = _np(_frames(sensor, jax.random.key(4), 50))
+    sensor = Imaging(noise_std=0.3, period=5, latency=10)  # a schedule compiled for the schedule test
+    first = _np(_frames(sensor, jax.random.key(3), FRAMES))
+    again = _np(_frames(sensor, jax.random.key(3), FRAMES))
+    other = _np(_frames(sensor, jax.random.key(4), FRAMES))
     for a, b in zip(first, again):
         np.testing.assert_array_equal(a, b)
-    # a new image (every other period from k = latency) differs in every coordinate
-    assert np.all(first[0][3::2] != other[0][3::2])
+    # a new image (every 5th period from k = latency) differs in every coordinate
+    assert np.all(first[0][10::5] != other[0][10::5])
     # the schedule does not depend on the noise
     np.testing.assert_array_equal(first[1], other[1])
     np.testing.assert_array_equal(first[2], other[2])
@@ -136,7 +147,7 @@ def test_noise_is_deterministic_given_the_key_and_differs_with_it():
 
 def test_latency_delays_the_noisy_images_it_does_not_redraw_them():
     """With latency L the frame at k is the image of the L = 0 sensor at k - L (the k = 0 one before)."""
-    latency, n, key = 10, 60, jax.random.key(11)
+    latency, n, key = 4, FRAMES, jax.random.key(11)  # the lost-image test's schedules: compiled once
     now = _np(_frames(Imaging(noise_std=0.2, period=3), key, n))[0]
     late = _np(_frames(Imaging(noise_std=0.2, period=3, latency=latency), key, n))[0]
     np.testing.assert_array_equal(late[latency:], now[:-latency])
@@ -148,7 +159,7 @@ def test_latency_delays_the_noisy_images_it_does_not_redraw_them():
 
 
 def test_dropout_fraction_is_binomial():
-    p, n = 0.25, NOISE_FRAMES
+    p, n = 0.25, FRAMES
     _, ages, fresh = _np(_frames(Imaging(dropout=p), jax.random.key(5), n))
     lost = ~fresh[1:]  # period 1, latency 0: every period takes an image unless it is lost
     assert abs(lost.mean() - p) < 5 * np.sqrt(p * (1 - p) / (n - 1)), lost.mean()
@@ -160,7 +171,7 @@ def test_dropout_fraction_is_binomial():
 
 @pytest.mark.parametrize("latency", [0, 4])
 def test_a_lost_image_holds_the_previous_frame(latency):
-    period, p, n = 3, 0.4, 3000
+    period, p, n = 3, 0.4, FRAMES
     positions, ages, fresh = _np(_frames(Imaging(period=period, latency=latency, dropout=p, noise_std=0.1),
                                          jax.random.key(9), n))
     k = np.arange(n)
@@ -279,9 +290,8 @@ def test_batch_noise_of_needle_i_is_that_of_simulate_with_fold_in_key_i():
     batch = _np(simulate_batch(PATH, q0, _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT, sensor=sensor,
                                key=key, outputs=rows))
     for i in range(3):
-        single = _np(simulate(PATH, q0[i], _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                              sensor=Imaging(period=5, latency=10, noise_std=sigma[i]),
-                              key=jax.random.fold_in(key, i), outputs=rows))
+        # simulate (jitted: the NaN test's program) with needle i's noise_std and key
+        single = _np(_imaged(PATH, q0[i], _controller(), sigma[i], jax.random.fold_in(key, i)))
         np.testing.assert_allclose(batch.state_estimate[i], single.state_estimate, rtol=0, atol=1e-12)
         np.testing.assert_allclose(batch.state[i], single.state, rtol=0, atol=1e-12)
         assert int(batch.status[i]) == int(single.status)
@@ -347,11 +357,8 @@ def test_from_rates_rounds_to_whole_periods():
 
 @pytest.mark.slow  # > 3 s on 2 cores (compiles)
 def test_nan_noise_std_under_jit_ends_nonfinite():
-    @jax.jit
-    def run(noise_std):
-        return simulate(PATH, Q0_OFF, _controller(), kappa=KAPPA, num_steps=SHORT, v=V, dt=DT,
-                        sensor=Imaging(period=5, latency=10, noise_std=noise_std),
-                        outputs=("state", "active"))  # the rows read here: a smaller program
+    def run(noise_std):  # the default key, explicit; a float64 array as the batch test's per-needle leaf
+        return _imaged(PATH, Q0_OFF, _controller(), jnp.asarray(noise_std, jnp.float64), jax.random.key(0))
 
     assert int(run(0.05).status) in (Status.ok, Status.reached_end)
     trajectory = run(jnp.nan)

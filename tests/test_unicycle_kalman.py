@@ -180,7 +180,8 @@ def test_closed_loop_helix_on_the_unicycle_with_imaging():
     # Every period's row: rows every 50 compile the loop's body three times (first row, between rows, last).
     trajectory = scenario.run(q0=q0, plant=jneedle.plants.Unicycle(),
                               sensor=jneedle.sensing.Imaging(period=5, latency=10, noise_std=0.1),
-                              estimator=UnicycleKalman(noise_std=0.1), key=jax.random.key(0))
+                              estimator=UnicycleKalman(noise_std=0.1), key=jax.random.key(0),
+                              outputs=("state", "state_estimate", "distance", "active"))  # the rows read here
     rmse = np.asarray(jax.vmap(jneedle.metrics.rmse)(trajectory))
     active = np.asarray(trajectory.active)
     error = np.asarray(trajectory.state_estimate - trajectory.state)
@@ -355,7 +356,8 @@ def _rotvec(matrix):
 def test_prediction_is_the_exact_step_and_F_is_the_jacobian_of_the_step_in_error_coordinates():
     """F (closed form) against central differences of delta -> step(x [+] delta) [-] step(x) (NumPy, scipy expm)."""
     state, (omega, kappa_hat) = _state(), (2.3, 0.008)
-    predicted = _advance(FILTER, state, None, omega, kappa_hat)
+    # q_hat is unused by this filter; an array (what the loop passes) shares _advance's program with the NaN test.
+    predicted = _advance(FILTER, state, np.zeros(5), omega, kappa_hat)
     position, rotation = np.asarray(state.position), np.asarray(state.rotation)
     p, R = _twist_step(position, rotation, omega, kappa_hat)
     np.testing.assert_allclose(predicted.position, p, rtol=0, atol=1e-14)
@@ -484,7 +486,10 @@ def _inputs(steps, dtype=jnp.float64, seed=5):
     """Images of one unicycle needle (noise 0.1 mm), fresh every 3rd period, 1 period late; its true angles."""
     rng = np.random.default_rng(seed)
     omegas = np.repeat(rng.uniform(-OMEGA_MAX, OMEGA_MAX, -(-steps // BLOCK)), BLOCK)[:steps]
-    positions, thetas = (np.asarray(x) for x in _truth(jnp.asarray(_np_rotation(0.3, 0.32)), jnp.asarray(omegas)))
+    # Padded to STEPS periods: one _truth program for every length (a scan's first rows ignore the later inputs).
+    padded = np.concatenate([omegas, np.zeros(max(STEPS - steps, 0))])
+    positions, thetas = (np.asarray(x)[:steps] for x in _truth(jnp.asarray(_np_rotation(0.3, 0.32)),
+                                                               jnp.asarray(padded)))
     phis = 0.3 + np.concatenate([[0.0], np.cumsum(omegas[:-1] * DT)])
     images = np.roll(np.array(positions), 1, axis=0) + 0.1 * rng.normal(size=(steps, 3))
     fresh = np.arange(steps) % 3 == 1
@@ -536,8 +541,9 @@ def test_jit_and_vmap_agree_with_eager_calls():
     """Three needles with three filters under jit(vmap(scan)); the last one stepped by eager calls."""
     steps = 4
     batch = [_inputs(steps, seed=seed)[0] for seed in (9, 10, 11)]
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *batch)
-    filters = jax.tree.map(lambda x: jnp.asarray([x, 1.5 * x, 0.5 * x]), FILTER)
+    # Stacked in NumPy: eager JAX stacks compile a program per shape.
+    stacked = jax.tree.map(lambda *xs: np.stack(xs), *batch)
+    filters = jax.tree.map(lambda x: np.asarray([x, 1.5 * x, 0.5 * x]), FILTER)
     batched_final, batched_rows = jax.jit(jax.vmap(_rollout, in_axes=(0, 0, 0, 0, 0, 0, None, None)))(
         filters, *stacked, 0.3, KAPPA)
     ukf = jax.tree.map(lambda x: x[2], filters)
