@@ -225,6 +225,7 @@ def project(
         u_guess = jnp.asarray(u_guess, p.dtype)
         if u_guess.shape != ():
             raise ValueError(f"project: `u_guess` must be a scalar, got shape {u_guess.shape}.")
+    # num_samples is static and unused with a guess: None then, so that it keys no extra program.
     return _solve(path, p, u_guess, newton_steps, None if u_guess is not None else num_samples)
 
 
