@@ -57,13 +57,14 @@ def _short_two_obstacles(num_steps=300):
 
 @pytest.mark.slow
 def test_a_run_that_only_gets_worse_returns_the_untuned_setup():
-    """The real validation, a run forced to get worse (each step bends the path 4 mm further): the untuned
-    scenario is returned, and the test batch sees exactly its numbers."""
+    """The real validation, a run forced to get worse (each step pulls the path's first free control point 4 mm
+    further off the needles' heading, in +y, so they track it worse): the untuned scenario is returned, and the
+    test batch sees exactly its numbers."""
     scenario = _short_two_obstacles()
     problem, params = tuning.problem_from_scenario(scenario, batch=2, weights=objectives.LossWeights(target=0.0))
 
     def update(params, opt_state, key):
-        return dict(params, path=params["path"].at[1, 2].add(4.0)), opt_state, {"loss": 0.0}
+        return dict(params, path=params["path"].at[0, 1].add(4.0)), opt_state, {"loss": 0.0}
 
     needles = tuning.sample_conditions(jax.random.key(1), scenario, problem.uncertainty, 8)
     start = tuning.validate(problem, tuning.untuned_setup(problem), needles)
@@ -72,8 +73,12 @@ def test_a_run_that_only_gets_worse_returns_the_untuned_setup():
     state = tuning.optimize(
         update, state, steps=3, key=jax.random.key(0), validate_every=1,
         validate_fn=lambda p, step: tuning.validate(problem, tuning.params_setup(problem, p), needles))
+    fit = next(record["objective"] for record in state.validation if record["step"] == 0)
     later = [record["objective"] for record in state.validation if record["step"] >= 1]
-    assert len(later) == 3 and min(later) > start["objective"]  # every step is worse (or infeasible: inf)
+    # Every step really is worse, than the start and than the step before, by far more than round-off
+    # (measured: +4.5 %, +9.3 %, +14 % over the untuned objective; the step-0 Bezier fit is within 5e-5 of it).
+    assert len(later) == 3 and all(b > 1.02 * a for a, b in zip([fit] + later, later))
+    assert later[0] > 1.02 * start["objective"]
     selected = tuning.selected_setup(problem, state)
     assert state.best_step <= 0 and state.best_objective <= start["objective"]
     assert selected.gains == pytest.approx({"k1": float(scenario.k1), "k2": float(scenario.k2)})
