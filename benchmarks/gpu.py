@@ -31,6 +31,17 @@ def measure(platform: str, n: int, steps: int, repeats: int) -> dict:
     return dict(row, platform=platform)
 
 
+def crossover_n(rows: list[dict]) -> int | None:
+    """The smallest N timed on both platforms at which the GPU's rate beats the CPU's, or None.
+
+    Args:
+        rows: :func:`measure`'s rows (``platform``, ``n``, ``trajectory_steps_per_s``).
+    """
+    rate = {(row["platform"], row["n"]): row["trajectory_steps_per_s"] for row in rows}
+    both = sorted(n for platform, n in rate if platform == "gpu" and ("cpu", n) in rate)
+    return next((n for n in both if rate["gpu", n] > rate["cpu", n]), None)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1000,10000,100000,1000000")
@@ -64,9 +75,7 @@ def main(argv=None) -> int:
             rows.append(row)
             print(f"{platform:8s} {n:9d} {row['first_call_s']:8.2f} {row['run_s']:8.3f} "
                   f"{row['trajectory_steps_per_s']:13.3e}", flush=True)
-    rate = {(row["platform"], row["n"]): row["trajectory_steps_per_s"] for row in rows}
-    crossover = next((n for (platform, n) in sorted(rate) if platform == "gpu" and ("cpu", n) in rate
-                      and rate["gpu", n] > rate["cpu", n]), None)
+    crossover = crossover_n(rows)
     if "gpu" in platforms:
         print(f"crossover: the GPU beats the CPU from N = {crossover}" if crossover else
               "crossover: the GPU did not beat the CPU at the sizes timed on both")
