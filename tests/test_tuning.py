@@ -25,15 +25,20 @@ def test_cylinder_signed_distance_against_brute_force(rng):
     side = [center + h * unit + radius * ring for h in np.linspace(-length / 2, length / 2, 121)]
     caps = [center + s * length / 2 * unit + r * ring for s in (-1, 1) for r in np.linspace(0, radius, 41)]
     surface = np.concatenate(side + caps)
-    for _ in range(20):
-        p = center + rng.normal(size=3) * 4
+    queries = np.stack([center + rng.normal(size=3) * 4 for _ in range(20)])
+    # All 20 points in one jitted call per cylinder (one program for both: they differ only in values); point
+    # by point, the first eager call compiled every op of the distance (0.9 s).
+    signed_distances = jax.jit(lambda cylinder, points: jax.vmap(cylinder.signed_distance)(points))
+    finite_distances = np.asarray(signed_distances(finite, queries))
+    infinite_distances = np.asarray(signed_distances(infinite, queries))
+    for p, finite_distance, infinite_distance in zip(queries, finite_distances, infinite_distances):
         brute = np.min(np.linalg.norm(surface - p, axis=1))
         offset = p - center
         along = offset @ unit
         inside = abs(along) < length / 2 and np.linalg.norm(offset - along * unit) < radius
-        np.testing.assert_allclose(float(finite.signed_distance(p)), -brute if inside else brute, atol=0.05)
+        np.testing.assert_allclose(finite_distance, -brute if inside else brute, atol=0.05)
         radial = np.linalg.norm(offset - along * unit) - radius
-        np.testing.assert_allclose(float(infinite.signed_distance(p)), radial, atol=1e-12)
+        np.testing.assert_allclose(infinite_distance, radial, atol=1e-12)
     with pytest.raises(ValueError, match="`radius`"):
         obstacles.Cylinder(center, axis, -1.0).check()
     with pytest.raises(ValueError, match="`axis`"):
@@ -57,10 +62,12 @@ def test_soft_clearance_bounds_the_true_minimum_within_its_bias():
     points = np.stack([xs, 8 + 0.01 * (xs - 70) ** 2, 0 * xs], axis=1)
     trajectory = _trajectory_through(points)
     true = float(np.min(np.linalg.norm(points - [70, 0, 0], axis=1)) - 5)
+    # Jitted: one program for the three biases (eager, each op of the first call compiled a program of its own).
+    soft_clearance = jax.jit(objectives.soft_clearance)
     for bias in (0.01, 0.05, 0.5):
-        soft = float(objectives.soft_clearance(trajectory, (sphere,), bias))
+        soft = float(soft_clearance(trajectory, (sphere,), bias))
         assert true - bias - 1e-12 <= soft <= true + 1e-12
-    assert float(objectives.soft_clearance(trajectory, (), 0.05)) >= 1e5
+    assert float(soft_clearance(trajectory, (), 0.05)) >= 1e5
 
 
 @pytest.mark.parametrize("rows", [141, 20_000])
@@ -75,13 +82,17 @@ def test_clearance_penalty_bias_at_the_margin_is_below_a_tenth_of_a_mm(rows):
     margin = float(weights.margin)
     sphere = obstacles.Sphere(jnp.array([0.0, 0.0, 0.0]), 3.0)
 
+    @jax.jit  # one program for the four calls below (eager, every op compiled a program of its own: 2-3 s)
+    def terms_through(points):
+        return objectives.loss_terms(jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=1.0),
+                                     _trajectory_through(points), target=jnp.zeros(3), obstacles=(sphere,),
+                                     omega_max=10.0, weights=weights)
+
     def penalty(clearance, shape):
         offset = 3.0 + clearance  # from the centre: the closest row is `clearance` from the surface
         xs = np.zeros(rows) if shape == "flat" else np.linspace(-70, 70, rows)
         points = np.stack([xs, np.full(rows, offset), np.zeros(rows)], axis=1)
-        terms = objectives.loss_terms(jneedle.Line(start=[0.0, 0, 0], direction=[1.0, 0, 0], length=1.0),
-                                      _trajectory_through(points), target=jnp.zeros(3), obstacles=(sphere,),
-                                      omega_max=10.0, weights=weights)
+        terms = terms_through(points)
         return float(terms["clearance_penalty"]), float(terms["soft_clearance"])
 
     for shape in ("flat", "pass"):
@@ -92,8 +103,9 @@ def test_clearance_penalty_bias_at_the_margin_is_below_a_tenth_of_a_mm(rows):
         # the soft minimum sits at most the configured 0.05 mm below the exact one
         assert margin + 0.2 - 0.05 - 1e-9 <= soft_above <= margin + 0.2 + 1e-9
         assert margin - 1.0 - 0.05 - 1e-9 <= soft_below <= margin - 1.0 + 1e-9
-    assert float(objectives.clearance_penalty(2.0 + 10 * 0.02, 2.0, 0.02)) < 1e-5  # clear by 10 h
-    np.testing.assert_allclose(float(objectives.clearance_penalty(-1.0, 2.0, 0.02)), 3.0, rtol=1e-6)
+    clearance_penalty = jax.jit(objectives.clearance_penalty)  # one program for both calls
+    assert float(clearance_penalty(2.0 + 10 * 0.02, 2.0, 0.02)) < 1e-5  # clear by 10 h
+    np.testing.assert_allclose(float(clearance_penalty(-1.0, 2.0, 0.02)), 3.0, rtol=1e-6)
 
 
 def _reaching_bezier(bend):
@@ -106,11 +118,13 @@ def _reaching_bezier(bend):
 
 def test_reach_penalty_is_zero_when_reachable_and_matches_the_exact_check():
     start = jnp.array([0.0, 0, 0, 0, 0.3])
+    # Jitted: one program for both paths (eager, every op of the penalty compiled a program of its own: 3 s).
+    reach_penalty = jax.jit(objectives.reach_penalty)
     for bend, reachable in ((-2.0, True), (8.0, False)):
         path = _reaching_bezier(bend)
         exact = scenarios.turning_limit(path, start, 0.0018 * 0.9)
         assert (exact is None) == reachable
-        value = float(objectives.reach_penalty(path, start, 0.0018, margin=0.1))
+        value = float(reach_penalty(path, start, 0.0018, margin=0.1))
         assert (value == 0.0) == reachable, (bend, value)
 
 
@@ -142,7 +156,7 @@ def test_bezier_from_arc_keeps_entry_and_fits():
     np.testing.assert_allclose(points[-1], [140.0, 0.0, 0.0], atol=1e-9)
     tangent = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
     np.testing.assert_allclose(tangent, np.asarray(scenario.path.geometry(0.0).tangent), atol=1e-12)
-    samples = np.asarray(bezier.sample(101))
+    samples = np.asarray(jax.jit(lambda curve: curve.sample(101))(bezier))  # one program (eager: 1.2 s of them)
     centre = np.array([70.0, -math.sqrt(130**2 - 70**2), 0.0])
     assert np.max(np.abs(np.linalg.norm(samples - centre, axis=1) - 130.0)) < 0.05  # mm
 
@@ -251,9 +265,9 @@ def test_optimizer_rejects_unknown_choice():
     assert isinstance(tuning.make_optimizer("both"), optax.GradientTransformation)
 
 
-@pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_curvature_penalty_is_a_hinge_at_the_limit():
     arc = jneedle.Arc(start=[0.0, 0, 0], tangent=[1.0, 0, 0], bend=[0.0, 1, 0], radius=100.0, length=50.0)  # c = 0.01
-    assert float(objectives.curvature_penalty(arc, 0.02)) < 1e-5
-    np.testing.assert_allclose(float(objectives.curvature_penalty(arc, 0.005)), 1.0, rtol=1e-6)  # c / c_max - 1
-    np.testing.assert_allclose(float(objectives.curvature_penalty(arc, 0.01)), 0.05 * math.log(2), rtol=1e-9)
+    curvature_penalty = jax.jit(objectives.curvature_penalty)  # one program for the three limits
+    assert float(curvature_penalty(arc, 0.02)) < 1e-5
+    np.testing.assert_allclose(float(curvature_penalty(arc, 0.005)), 1.0, rtol=1e-6)  # c / c_max - 1
+    np.testing.assert_allclose(float(curvature_penalty(arc, 0.01)), 0.05 * math.log(2), rtol=1e-9)
