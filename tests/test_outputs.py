@@ -69,8 +69,9 @@ def test_without_rows_the_stride_changes_nothing_and_the_step_is_compiled_once()
 
 
 def test_order_and_repeats_do_not_matter():
-    a = _run(outputs=["distance", "state", "distance"])
-    b = _run(outputs=("state", "distance"))
+    # The fields of the first test's stride-1 run (as a set): its compiled program, none of their own.
+    a = _run(outputs=["distance", "active", "state", "s", "distance", "active"])
+    b = _run(outputs=("state", "distance", "s", "active"))
     np.testing.assert_array_equal(a.distance, b.distance)
 
 
@@ -103,7 +104,8 @@ def test_batch_and_noisy_sensor_outputs_match_the_full_batch():
 
 
 def test_a_metric_names_the_rows_it_lacks():
-    bare = _run(outputs=("state",))
+    # No rows at all (the program of the no-rows test): each metric still lacks exactly the rows it names.
+    bare = _run(outputs=(), save_every=STEPS)
     with pytest.raises(ValueError, match=r"rmse: needs the trajectory's 'distance', 'active' rows"):
         metrics.rmse(bare)
     with pytest.raises(ValueError, match=r"'omega_raw'"):

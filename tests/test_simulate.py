@@ -211,13 +211,14 @@ def test_recorded_distance_matches_brute_force_projection(offset_runs):
     """The recorded distance is the true closest-point distance (dense NumPy sampling of the helix)."""
     path, _, trajectory = offset_runs["helix"]
     grid = np.linspace(0.0, float(path.length), 200_001)
-    points = np.asarray(jax.vmap(path.point)(jnp.asarray(grid)))
+    point = jax.jit(jax.vmap(path.point))  # one program per shape, not op by op
+    points = np.asarray(point(jnp.asarray(grid)))
     for k in np.linspace(0, N_LONG, 12).astype(int):
         p = trajectory.state[k, :3]
         near = np.abs(grid - trajectory.s[k]) < 2.0
         best = grid[near][np.argmin(np.linalg.norm(points[near] - p, axis=1))]
         fine = jnp.linspace(best - 1e-3, best + 1e-3, 2001)
-        brute = np.min(np.linalg.norm(np.asarray(jax.vmap(path.point)(fine)) - p, axis=1))
+        brute = np.min(np.linalg.norm(np.asarray(point(fine)) - p, axis=1))
         assert abs(brute - trajectory.distance[k]) < 1e-9
         np.testing.assert_allclose(trajectory.z2[k], 0.5 * trajectory.distance[k] ** 2, rtol=1e-12, atol=1e-300)
 
@@ -509,10 +510,14 @@ def test_depth_parameter_on_an_arc():
                                rtol=1e-9)
 
 
+# One compiled program (shared by the two tests that read it), not op by op over 10,001 rows.
+_lateral_errors = jax.jit(metrics.lateral_errors)
+
+
 def test_lateral_errors_match_a_numpy_reference(offset_runs):
     path, _, trajectory = offset_runs["arc130"]
     radius, angle = 130.0, math.asin(70.0 / 130.0)
-    e_y, e_z = metrics.lateral_errors(path, trajectory)
+    e_y, e_z = _lateral_errors(path, trajectory)
     positions = trajectory.state[:, :3]
     inside = (positions[:, 0] >= 0) & (positions[:, 0] <= 140.0)
     s = _arc_x_inverse(positions[inside, 0], radius, angle)
@@ -576,7 +581,7 @@ def test_tracking_metrics_collects_the_parts(offset_runs):
     path, _, trajectory = offset_runs["arc130"]
     sphere = Sphere(center=jnp.array([70.0, 0.0, 0.0]), radius=5.0)
     summary = metrics.tracking_metrics(path, trajectory, obstacles=(sphere,), omega_max=OMEGA_MAX)
-    e_y, e_z = metrics.lateral_errors(path, trajectory)
+    e_y, e_z = _lateral_errors(path, trajectory)
     np.testing.assert_allclose(float(summary.max_abs_e_y), np.max(np.abs(e_y)), rtol=1e-14)
     np.testing.assert_allclose(float(summary.max_abs_e_z), np.max(np.abs(e_z)), rtol=1e-14)
     np.testing.assert_allclose(float(summary.rmse), float(metrics.rmse(trajectory)), rtol=1e-14)
@@ -651,7 +656,7 @@ def test_helix_scenario_geometry():
     np.testing.assert_allclose(np.linalg.norm(cross, axis=1) / np.linalg.norm(d1, axis=1) ** 3, c, rtol=1e-5)
     np.testing.assert_allclose(np.sum(cross * d3, axis=1) / np.sum(cross**2, axis=1), torsion, rtol=1e-3)
     # the tangent keeps the angle alpha with the x axis
-    tangents = np.asarray(jax.vmap(lambda w: path.geometry(w).tangent)(jnp.asarray(u)))
+    tangents = np.asarray(jax.jit(jax.vmap(lambda w: path.geometry(w).tangent))(jnp.asarray(u)))
     np.testing.assert_allclose(tangents[:, 0], math.cos(alpha), atol=1e-12)
     np.testing.assert_allclose(sc.target, points[-1], atol=1e-9)
     assert float(sc.q0[4]) == alpha
@@ -868,15 +873,18 @@ def test_truncated_gradient_is_the_gradient_of_the_last_window():
     truncated, truncated_value = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], window), has_aux=True)(gains)
     exact, _ = jax.jacfwd(lambda g: final(g, q0, num_steps, q0[4], 0), has_aux=True)(gains)
     # The reference: a new rollout from the state at step 200, with the controller's theta estimate there.
+    # The states come from N_SHORT (> num_steps) steps with every row: a program the status tests already
+    # compile; its rows up to num_steps are those of a num_steps rollout.
     cut = 2 * window
-    full = simulate(line, q0, controller(gains), kappa=KAPPA, num_steps=num_steps, outputs=("state",))
+    full = simulate(line, q0, controller(gains), kappa=KAPPA, num_steps=N_SHORT)
+    assert bool(full.active[num_steps])  # still moving at num_steps: row num_steps is that run's final state
     start = full.state[cut]
     theta_hat = q0[4] + 1.1 * KAPPA * 1.0 * cut * 0.01
     reference, _ = jax.jacfwd(lambda g: final(g, start, num_steps - cut, theta_hat, 0), has_aux=True)(gains)
     np.testing.assert_allclose(truncated, reference, rtol=1e-7, atol=1e-12)
     assert not np.allclose(truncated, exact, rtol=1e-3)
     # Values are untouched.
-    np.testing.assert_array_equal(truncated_value, full.final_state[:3])
+    np.testing.assert_array_equal(truncated_value, full.state[num_steps, :3])
     with pytest.raises(ValueError, match="truncate_gradient"):
         final(gains, q0, 10, q0[4], -1)
 
@@ -888,14 +896,15 @@ def test_save_every_keeps_the_same_states_at_the_saved_steps():
     controller = _controller()
     # Only the compared rows: smaller programs (each stride compiles the step three times).
     fields = ("state", "time", "omega", "distance", "u", "s", "active")
+    # The reference: every row of N_SHORT steps on a Line, a program the status tests already compile.
     # (As NumPy arrays: the row picks below are then no compiled gathers.)
-    full = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=95, outputs=fields))
-    for save_every in (10, 95):  # one that divides nothing, and start and end only
-        sparse = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=95, save_every=save_every,
+    full = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=N_SHORT))
+    for save_every in (30, N_SHORT):  # one that divides nothing, and start and end only
+        sparse = _np(simulate(line, q0, controller, kappa=KAPPA, num_steps=N_SHORT, save_every=save_every,
                               outputs=fields))
-        saved = np.arange(0, 95 + save_every, save_every)
+        saved = np.arange(0, N_SHORT + save_every, save_every)
         assert sparse.state.shape[0] == len(saved)
-        inside = saved[saved <= 95]
+        inside = saved[saved <= N_SHORT]
         for field in fields:
             np.testing.assert_array_equal(getattr(sparse, field)[: len(inside)], getattr(full, field)[inside])
         np.testing.assert_array_equal(sparse.final_state, full.final_state)
@@ -906,15 +915,20 @@ def test_save_every_keeps_the_same_states_at_the_saved_steps():
 
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_chunked_batch_equals_the_vmapped_one():
-    line = _x_line()
-    q0 = jnp.tile(jnp.array([0.0, 0.4, -0.3, 0.2, 0.05]), (7, 1)).at[:, 1].add(jnp.linspace(0, 0.2, 7))
-    kappa = jnp.linspace(0.0019, 0.0021, 7)
-    whole = simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=120)
-    chunked = simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=120, chunk_size=3)  # 3 + 3 + 1
+    arc, q0, kappa, _, _ = _batch_inputs()
+    # 8 members mixed over the chunks, batched as in test_simulate_batch_equals_the_loop: the vmapped run is
+    # that test's compiled program (same shapes, same batched arguments), only the chunked one compiles.
+    # The default gains (as arrays, per member): the rotation limit binds, so that round-off differences
+    # between the two programs would be amplified, not hidden.
+    pick = jnp.array([0, 1, 2, 3, 2, 0, 3, 1])
+    q0, kappa = q0[pick], kappa[pick]
+    controller = _controller(k1=jnp.full(pick.shape, 25.0), k2=jnp.full(pick.shape, 10.0))
+    whole = simulate_batch(arc, q0, controller, kappa=kappa, num_steps=N_SHORT)
+    chunked = simulate_batch(arc, q0, controller, kappa=kappa, num_steps=N_SHORT, chunk_size=3)  # 3 + 3 + 2
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
         np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="chunk_size"):
-        simulate_batch(line, q0, _controller(), kappa=kappa, num_steps=5, chunk_size=0)
+        simulate_batch(arc, q0, controller, kappa=kappa, num_steps=5, chunk_size=0)
 
 
 # ----------------------------------------------------------------------------- 12. validation
@@ -963,15 +977,16 @@ def test_simulate_validation(overrides, field):
 @pytest.mark.slow  # > 3.4 s on 2 cores: not in the quick subset
 def test_position_noise_is_what_the_controller_sees(rng):
     noise = 0.01 * rng.standard_normal((11, 3))
-    rows = ("state", "state_estimate", "distance", "omega_raw")  # only those read: smaller programs
+    rows = ("state", "state_estimate", "distance", "omega_raw")  # only those read: a smaller program
     trajectory = _np(_call(position_noise=jnp.asarray(noise), outputs=rows))
-    clean = _np(_call(outputs=rows))
+    # Without noise: the first 11 rows of an N_SHORT-step run (every row), a program the status tests compile.
+    clean = _np(_call(num_steps=N_SHORT))
     assert trajectory.state.shape == (11, 5)
     np.testing.assert_allclose(trajectory.state_estimate[:, :3], trajectory.state[:, :3] + noise, rtol=0, atol=1e-14)
     # the recorded distance is the true one: |(y, z)| of the tip on the x axis
     np.testing.assert_allclose(trajectory.distance, np.linalg.norm(trajectory.state[:, 1:3], axis=1), rtol=1e-12)
     np.testing.assert_array_equal(trajectory.state[0], clean.state[0])
-    assert not np.allclose(trajectory.omega_raw, clean.omega_raw)
+    assert not np.allclose(trajectory.omega_raw, clean.omega_raw[:11])
 
 
 @pytest.mark.parametrize("overrides", [

@@ -103,19 +103,21 @@ def test_every_controller_plant_and_a_held_command_behind_imaging(controller):
 def test_saturation_is_judged_against_the_limit_in_force_and_a_zero_command_never_counts():
     """With the drilling limit the command's limit shrinks near the path; a limit of 0 saturates nothing."""
     drilling = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, drill_radius=1.0, drill_omega_max=2.0)
-    full = jneedle.simulate(HELIX, Q0, drilling, kappa=0.002, num_steps=300)
-    plain = jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=300)
+    # STEPS periods and every output: the program of the first test (the drilling limit's leaves are values),
+    # no compile of its own; the claim does not depend on the horizon.
+    full = jneedle.simulate(HELIX, Q0, drilling, kappa=0.002, num_steps=STEPS)
+    plain = jneedle.simulate(HELIX, Q0, FL, kappa=0.002, num_steps=STEPS)
     # Near the path |omega| reaches the ramped limit, below omega_max: the loop counts it, the row metric does not.
     assert int(full.saturated_steps) > 0
-    assert float(jneedle.metrics.saturated_fraction(full, 10.0)) < float(full.saturated_steps) / 300
+    assert float(jneedle.metrics.saturated_fraction(full, 10.0)) < float(full.saturated_steps) / STEPS
     assert int(full.saturated_steps) != int(plain.saturated_steps)
     # A limit ramping from 0 on the path: every command is clipped to its tiny limit, and exactly the
     # periods with a nonzero command count (a zero command never does, whatever the limit).
     crawling = jneedle.FLController(k1=25.0, k2=10.0, kappa_hat=0.0022, drill_radius=1e3, drill_omega_max=0.0)
-    tiny = jneedle.simulate(HELIX, Q0, crawling, kappa=0.002, num_steps=300)
+    tiny = jneedle.simulate(HELIX, Q0, crawling, kappa=0.002, num_steps=STEPS)
     omega = np.abs(np.asarray(tiny.omega))
     assert 0 < np.max(omega) < 0.1
-    assert int(tiny.saturated_steps) == np.sum(omega[:300] > 0)
+    assert int(tiny.saturated_steps) == np.sum(omega[:STEPS] > 0)
 
 
 def test_a_command_without_a_limit_is_never_saturated_and_the_default_run_still_works():
