@@ -1,9 +1,14 @@
-"""Helpers shared by the tests: independent NumPy rotation matrices and a cheaply compiled ``jit``."""
+"""Helpers shared by the tests: independent NumPy rotation matrices, a cheaply compiled ``jit``, and a loader of
+the benchmark scripts."""
 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
+import os
+import sys
+import types
 
 import jax
 import numpy as np
@@ -16,6 +21,17 @@ try:
 except Exception:  # an XLA without these options
     FAST_COMPILE = {}
 fast_jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE)
+
+BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+
+
+def load_benchmark(name: str) -> types.ModuleType:
+    """The script ``benchmarks/<name>.py`` as a module (registered under ``name``: dataclasses look it up there)."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(BENCHMARKS, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, module)
+    spec.loader.exec_module(module)
+    return module
 
 
 def rx(a: float) -> np.ndarray:

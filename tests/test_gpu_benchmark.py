@@ -1,15 +1,12 @@
 """benchmarks/gpu.py runs without a GPU, and its CPU/GPU crossover is the first size where the GPU is faster."""
 
-import importlib.util
 import json
-import os
 
 import jax
 
-_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "gpu.py")
-_spec = importlib.util.spec_from_file_location("needle_gpu_benchmark", _PATH)
-gpu = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(gpu)
+from _reference import load_benchmark
+
+gpu = load_benchmark("gpu")
 
 
 def _row(platform, n, rate):

@@ -1,15 +1,11 @@
 """benchmarks/kernels.py counts what a compiled loop does per step: checked on programs whose content is known."""
 
-import importlib.util
-import os
-
 import jax
 import jax.numpy as jnp
 
-_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "kernels.py")
-_spec = importlib.util.spec_from_file_location("needle_kernels", _PATH)
-kernels = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(kernels)
+from _reference import load_benchmark
+
+kernels = load_benchmark("kernels")
 
 
 def _profile(step, carry):

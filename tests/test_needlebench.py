@@ -1,7 +1,6 @@
 """benchmarks/needlebench.py: the smoke run (every cell, finite numbers, common random numbers), its exact counters,
 the vessel's raised Bezier, and the scenarios and needles it builds."""
 
-import importlib.util
 import itertools
 import json
 import math
@@ -16,20 +15,13 @@ import pytest
 
 import jneedle
 from jneedle import scenarios
+from _reference import load_benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "benchmarks", "needlebench.py")
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("needlebench", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("needlebench", module)  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-nb = _module()
+nb = load_benchmark("needlebench")
 
 NUMBERS = ("rmse_median", "rmse_p95", "target_error_median", "success", "reached", "reached_no_collision",
            "turns_median", "saturated_median", "wall_s", "compile_s")

@@ -8,6 +8,8 @@ import re
 
 import pytest
 
+from _reference import load_benchmark
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
 DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md")))
@@ -102,13 +104,7 @@ def test_the_readme_is_short():
 
 
 def _performance_table():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("performance_table",
-                                                  os.path.join(ROOT, "benchmarks", "performance_table.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("performance_table")
 
 
 def test_the_readme_performance_table_is_the_benchmarks_output():
